@@ -12,7 +12,7 @@ the targets are recomputed at once). The numbers are crunched for all servos tog
 numba kernel (:func:`_servo_kernel`). Tables are accessed through their byte image ``raw`` at
 the addresses their ``fields`` give (``set_value``/``value`` when a table has no ``raw``).
 Per servo, with U = 0.0051133 rad per raw unit, τ_s = 1.5 Nm (stall torque) and
-ω_0 = 114 rpm (no-load speed at full duty; ``moving_speed`` 0):
+ω_0 = 59 rpm (the data sheet's no-load speed at 12 V, full duty; ``moving_speed`` 0):
 
 * **Goal**: ``goal_position`` clamped into ``[cw_angle_limit, ccw_angle_limit]``;
   e = goal − q. The CCW (e > 0, raw position increasing) or CW margin and slope apply.
@@ -28,7 +28,13 @@ Per servo, with U = 0.0051133 rad per raw unit, τ_s = 1.5 Nm (stall torque) and
     the margin.
 
   The motor is a PyBullet ``VELOCITY_CONTROL`` motor (an implicit velocity constraint,
-  stable at 240 Hz, SPEC §3.1) with that target speed and that force limit. So an unloaded
+  stable at 240 Hz, SPEC §3.1) with that target speed and a force limit that falls with
+  the speed as a DC motor's torque does (back-EMF): ``τ_s·|s·d − ω/ω_0|``, s the direction
+  of the goal and d the duty, capped at the torque limit. So the torque is ``τ_s·d`` at
+  rest, none at the no-load speed ``d·ω_0``, and a servo driven backwards brakes with more;
+  the mechanical power peaks at ``τ_s·ω_0/4`` ≈ 2.3 W. (A motor whose full torque lasts up
+  to full speed has four times that power at half speed and more near full speed: that
+  made the virtual King Spider kick itself off the floor.) So an unloaded
   servo runs to its goal as a P controller, and a loaded one settles where the available
   torque equals the load: under a static load τ_L > punch it sags by
   ``margin + slope·(τ_L/τ_s − punch/1023)`` units, as compliance does on the real servo
@@ -36,12 +42,13 @@ Per servo, with U = 0.0051133 rad per raw unit, τ_s = 1.5 Nm (stall torque) and
   make six legs on the ground fight each other through the floor.
 * **Torque limit**: d_max = min(max_torque, torque_limit)/1023 caps the torque
   (τ_max = 1.5 Nm·d_max) and, in wheel mode, the duty.
-* **Speed limit**: ``moving_speed`` × 0.111 rpm (0 = no limit, i.e. ω_0 = 114 rpm). The target
-  speed is clipped to it, and the servo holds it while the torque suffices.
+* **Speed limit**: ``moving_speed`` × 0.111 rpm (0 = no limit, i.e. ω_0 = 59 rpm; the
+  register reaches 114 rpm, which a 12 V AX-12 cannot). The target speed is clipped to it,
+  and the servo holds it while the torque suffices.
 * **torque_enable = 0** (or a torque limit of 0): force limit 0, the joint is limp (no
   torque, no friction).
 * **Wheel mode** (both angle limits 0): ``moving_speed`` bits 0–9 are the duty d and bit 10
-  the direction (1 = CW): target speed d·ω_0, force limit d·τ_s; no position loop.
+  the direction (1 = CW): target speed d·ω_0, the force limit as above; no position loop.
 
 Written back every physics step: ``present_position`` (nearest raw), ``present_speed``
 (|ω| in 0.111 rpm units, bit 10 set for CW = decreasing position), ``present_load``
@@ -102,7 +109,7 @@ except ImportError:  # pragma: no cover - numba is a project dependency; plain P
 
 U = 0.0051133  # rad per raw position unit
 TAU_STALL = 1.5  # Nm, AX-12 stall torque
-OMEGA_MAX = 114.0 * 2 * math.pi / 60  # rad/s: moving_speed 0 (no speed control)
+OMEGA_MAX = 59.0 * 2 * math.pi / 60  # rad/s: the data sheet's no-load speed at 12 V (moving_speed 0)
 SPEED_UNIT = 0.111 * 2 * math.pi / 60  # rad/s per moving/present speed unit
 LOAD_UNIT = TAU_STALL / 1023.0  # Nm per present_load unit
 AMBIENT_C = 30.0
@@ -232,7 +239,8 @@ def _servo_kernel(q, v, tau, dt, P, S, O, block):
             if d > dmax:
                 d = dmax
             duty = d
-            O[O_TARGET, i] = d * 11.938052083641214 * (1.0 if wd >= 0.0 else -1.0)
+            sgn = 1.0 if wd >= 0.0 else -1.0
+            O[O_TARGET, i] = d * OMEGA_MAX * sgn
         else:
             e = P[P_GOAL_RAD, i] - q[i]
             if e >= 0.0:
@@ -254,12 +262,16 @@ def _servo_kernel(q, v, tau, dt, P, S, O, block):
             duty = punch + ramp
             if duty > dmax:
                 duty = dmax
-            speed = ramp * 11.938052083641214
+            speed = ramp * OMEGA_MAX
             if speed > P[P_VMAX, i]:
                 speed = P[P_VMAX, i]
             O[O_TARGET, i] = sgn * speed
         S[S_DUTY, i] = duty
-        O[O_FORCE, i] = duty * 1.5
+        # DC motor: the torque the duty gives falls with the speed (back-EMF), τ = τ_s·(d − ω/ω_0)
+        force = abs(sgn * duty - v[i] / OMEGA_MAX)
+        if force > dmax:
+            force = dmax
+        O[O_FORCE, i] = force * 1.5
     return voltage
 
 
