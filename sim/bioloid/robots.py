@@ -40,9 +40,10 @@ are the negated, swapped limits of its left twin (e.g. ID 1 [−45°, −20°], 
 
 King Spider joint semantics (left side; the right side mirrors them):
 
-* hip yaw (IDs 1–6), axis +z: 0 = leg pointing straight sideways; positive swings the leg
-  backward, negative forward. The front legs' limits (ID 1: −45..−20°) keep them angled
-  20–45° forward.
+* hip yaw (IDs 1–6), axis +z: 0 = front and middle legs pointing straight sideways, rear
+  legs 30° backward of sideways (they are mounted at the rear corners, angled back);
+  positive swings the leg backward, negative forward. The front legs' limits (ID 1:
+  −45..−20°) keep them angled 20–45° forward.
 * hip pitch (IDs 7–12), horizontal axis perpendicular to the leg (body x at zero yaw):
   0 = femur horizontal; positive lifts the leg (foot up), negative pushes the foot down
   (body up).
@@ -70,16 +71,22 @@ Masses: an AX-12 is 55 g (32 × 50 × 40 mm); each link carries the servo housin
 plus its share of frames (the horn side belongs to the child link). The King Spider weighs
 1.82 kg, the Dinosaur 1.54 kg (:attr:`RobotModel.total_mass`).
 
+Proportions: no source gives the King Spider's dimensions, so these are ours. The front
+and rear hips sit 11 cm ahead of and behind the middle ones (a 26 cm body), and the rear
+legs are mounted 30° back. A shorter body tipped over: with the hips 7 cm apart and every
+leg mounted sideways, swinging q1 45° forward put all four middle and rear feet ahead of
+the centre of mass, and the body sat back on its rear edge. Uniformly random DCOB actions
+(3 seeds × 4 episodes of 50 s, measured) then turned that robot over in 12 of 12 episodes,
+after 6 s on average; this one turned over in 2 of 12.
+
 Collisions: links touch the floor and the wall, not each other. This is a known gap. With
-DCOB's targets at the joint limits (hip yaws at ±90° swing a middle leg into its
-neighbours), random motions turn the virtual King Spider over within about 8 s (11 of 12
-random 50 s episodes, measured), which a real one rarely does. With self-collision on
-(PyBullet's ``URDF_USE_SELF_COLLISION``), turn-overs fell to 1 in 12. But the same targets
-then jam legs against each other and the body: most learning episodes ended in an AX-12
-overload shutdown, or in overheating when the shutdown was off. The box-shaped legs here
-are fatter than the real thin frames, and the real geometry that would settle this is not
-published. The virtual operator aborts an episode once the robot has turned over (see
-``onboard.runtime.run``).
+PyBullet's self-collision on, DCOB's targets at the joint limits (hip yaws at ±90°, hip
+pitches at ±90°) jam the box-shaped legs against each other and the body, and most
+episodes ended in an AX-12 overload shutdown (9 of 12 random episodes with this layout).
+The box-shaped legs here are fatter than the real thin frames, and the real geometry that
+would settle this is not published. A turn-over is the King Spider's fall (``fall_tilt_deg``
+90°, no fall links: its belly on the floor is no fall), which the operator reports with the
+fall penalty (``onboard/robot/king_spider.toml``).
 
 The centre IR of the AX-S1 is modelled (``sim.bioloid.actuators``) as the inverse law
 ``raw = gain · (a/d − b)`` with d in decimetres; :data:`IR_CALIBRATION` gives ``a``, ``b``
@@ -153,6 +160,7 @@ class _Joint:
     axis: tuple[float, float, float] = (1.0, 0.0, 0.0)
     lower: float = 0.0
     upper: float = 0.0
+    yaw: float = 0.0  # rad: the joint frame turned about the parent's z axis
 
 
 def _box_inertia(m: float, size: tuple[float, float, float]) -> tuple[float, float, float]:
@@ -187,10 +195,10 @@ def _urdf(name: str, links: list[_Link], joints: list[_Joint]) -> str:
     for j in joints:
         out.append(f'  <joint name="{j.name}" type="{j.kind}">')
         out.append(f'    <parent link="{j.parent}"/><child link="{j.child}"/>')
-        out.append(f'    <origin xyz="{_vec(j.xyz)}" rpy="0 0 0"/>')
+        out.append(f'    <origin xyz="{_vec(j.xyz)}" rpy="0 0 {_f(j.yaw)}"/>')
         if j.kind == "revolute":
             out.append(f'    <axis xyz="{_vec(j.axis)}"/>')
-            out.append(f'    <limit lower="{_f(j.lower)}" upper="{_f(j.upper)}" effort="1.5" velocity="11.94"/>')
+            out.append(f'    <limit lower="{_f(j.lower)}" upper="{_f(j.upper)}" effort="1.5" velocity="6.18"/>')
             out.append('    <dynamics damping="0" friction="0"/>')
         out.append('  </joint>')
     out.append('</robot>')
@@ -341,9 +349,10 @@ class RobotModel:
 # King Spider
 # --------------------------------------------------------------------------------------------
 
-KS_BODY_SIZE = (0.18, 0.10, 0.045)
-KS_HIP_X = {"front": 0.07, "middle": 0.0, "rear": -0.07}
+KS_BODY_SIZE = (0.26, 0.10, 0.045)
+KS_HIP_X = {"front": 0.11, "middle": 0.0, "rear": -0.11}
 KS_HIP_Y = 0.06  # lateral position of the hip yaw axes
+KS_MOUNT_YAW_DEG = {"front": 0.0, "middle": 0.0, "rear": 30.0}  # leg direction at hip yaw 0, from sideways (+ backward)
 KS_COXA = 0.035  # hip yaw axis → hip pitch axis
 KS_FEMUR = 0.07  # hip pitch axis → knee axis
 KS_TIBIA = 0.09  # knee axis → centre of the foot sphere
@@ -378,7 +387,8 @@ def _king_spider() -> RobotModel:
                             _Shape("sphere", (KS_FOOT_R,), (0, 0, -KS_TIBIA))], contact=True))
         feet.append(tibia)
         names = (f"hip_yaw_{leg}", f"hip_pitch_{leg}", f"knee_{leg}")
-        joints.append(_Joint(names[0], "revolute", "body", coxa, (KS_HIP_X[pos], s * KS_HIP_Y, 0), (0, 0, 1)))
+        joints.append(_Joint(names[0], "revolute", "body", coxa, (KS_HIP_X[pos], s * KS_HIP_Y, 0), (0, 0, 1),
+                             yaw=s * math.radians(KS_MOUNT_YAW_DEG[pos])))
         joints.append(_Joint(names[1], "revolute", coxa, femur, (0, s * KS_COXA, 0), (1, 0, 0)))
         joints.append(_Joint(names[2], "revolute", femur, tibia, (0, s * KS_FEMUR, 0), (1, 0, 0)))
         for dxl_id, name in zip(ids, names):
@@ -395,8 +405,9 @@ def _king_spider() -> RobotModel:
     initial = {1: -math.pi / 9, 2: math.pi / 9}
     servos = sorted((ServoSpec(sv.dxl_id, sv.joint, sv.min_deg, sv.max_deg, initial.get(sv.dxl_id, 0.0))
                      for sv in servos), key=lambda sv: sv.dxl_id)
-    return RobotModel("king-spider", tuple(servos), SENSOR_ID, "ax_s1", "body", ("body",), tuple(feet),
-                      fall_tilt_deg=60.0, fall_height_fraction=0.0, links=tuple(links), joints=tuple(joints))
+    # a spider crawls on its belly: only a turn-over is a fall
+    return RobotModel("king-spider", tuple(servos), SENSOR_ID, "ax_s1", "body", (), tuple(feet),
+                      fall_tilt_deg=90.0, fall_height_fraction=0.0, links=tuple(links), joints=tuple(joints))
 
 
 # --------------------------------------------------------------------------------------------

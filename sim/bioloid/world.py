@@ -34,9 +34,10 @@ go limp), ``goal_position`` = the initial pose (so enabling the torque holds the
 temperature 30 °C, no alarms; ``sim_time`` = 0. Table objects are kept across resets (the bus
 holds references to them); all their fields, EEPROM included, are re-initialised.
 
-``fallen()``: the body tilts more than the robot's ``fall_tilt_deg`` (60°), or a fall link
-(the King Spider's body; the Dinosaur's torso, neck, head or AX-S1) touches the floor, or
-(Dinosaur) the torso drops below 60 % of its standing height. ``turned_over()``: the body
+``fallen()``: the body tilts more than the robot's ``fall_tilt_deg``, or a fall link touches
+the floor, or the torso drops below a fraction of its standing height. The Dinosaur falls at
+60° of tilt, with its torso, neck, head or AX-S1 on the floor, or below 60 % of its height;
+the King Spider only by turning over (90°: it crawls on its belly). ``turned_over()``: the body
 tilts beyond 90° (on its back or side), which the robot cannot undo by itself.
 
 Fault injection: :meth:`inject_overheat` and :meth:`inject_overload` (see the actuator model;

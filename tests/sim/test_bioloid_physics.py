@@ -3,7 +3,7 @@ models, and the world, driven through the control tables as the emulated bus dri
 
 Tolerances (stated once here): a servo on the stand reaches its goal within 1.5° (raw
 quantisation 0.15° + compliance margin 0.29° + the sag of a light leg); standing on the floor
-within 3.5° (compliance under the body's weight); a speed limit holds within 5 %.
+within 5° (compliance under the body's weight, and six feet that friction holds apart); a speed limit holds within 5 %.
 """
 from __future__ import annotations
 
@@ -15,8 +15,8 @@ import pybullet as p
 import pytest
 
 from sim.bioloid import robots
-from sim.bioloid.actuators import OMEGA_MAX, SPEED_UNIT, ir_distance, ir_value, signed
-from sim.bioloid.controltable import ERR_OVERHEAT, ERR_OVERLOAD
+from sim.bioloid.actuators import OMEGA_MAX, SPEED_UNIT, AX12Bank, ir_distance, ir_value, signed
+from sim.bioloid.controltable import ERR_OVERHEAT, ERR_OVERLOAD, ax12
 from sim.bioloid.world import BioloidWorld, hold_pose, realtime_factor
 
 DEG = math.pi / 180
@@ -231,7 +231,7 @@ def test_goal_positions_move_the_standing_robot(spider):
         set_goal(spider, dxl_id, goal)
     spider.step(1.0)
     for dxl_id, goal in goals.items():
-        assert present(spider, dxl_id) == pytest.approx(goal, abs=3.5 * DEG), dxl_id
+        assert present(spider, dxl_id) == pytest.approx(goal, abs=5 * DEG), dxl_id
     assert spider.base_pose()[0][2] > z0 + 0.01
     assert not spider.fallen()
 
@@ -248,10 +248,11 @@ def test_torque_off_is_limp(stand, spider):
     assert present(stand, 9) < 0.0  # the limp leg fell under its weight
     assert present(stand, 10) == pytest.approx(-40 * DEG, abs=1.5 * DEG)  # the other one still holds
     assert stand.tables[9].value("present_load") & 0x3FF == 0 and stand.tables[9].value("moving") == 0
-    # a robot left at power-on (torque off) collapses onto its body
+    # a robot left at power-on (torque off) collapses onto its belly, which is no fall for a spider
     spider.reset()
     spider.step(1.0)
-    assert spider.fallen() and spider.base_pose()[0][2] < 0.05
+    assert spider.base_pose()[0][2] < 0.05 and not spider.fallen()
+    assert p.getContactPoints(spider.body, spider.floor, linkIndexA=-1, physicsClientId=spider.client)
 
 
 def test_moving_speed_limits_the_joint_speed(stand):
@@ -272,13 +273,32 @@ def test_moving_speed_limits_the_joint_speed(stand):
         assert measured == pytest.approx(expected, rel=0.05)
         assert np.median(np.array(speeds)[mid]) == pytest.approx(speed_units, rel=0.05)
         assert angles[-1] == pytest.approx(80 * DEG, abs=1.5 * DEG)
-    # moving_speed 0: the maximum, 114 rpm, far faster
+    # moving_speed 0: no limit, the no-load speed of the data sheet (59 rpm at 12 V), far faster
     stand.reset()
     enable_all(stand)
     set_goal(stand, 3, 80 * DEG)
-    stand.step(0.25)
+    stand.step(0.35)
     assert present(stand, 3) == pytest.approx(80 * DEG, abs=1.5 * DEG)
-    assert OMEGA_MAX == pytest.approx(114 * 2 * math.pi / 60)
+    assert OMEGA_MAX == pytest.approx(59 * 2 * math.pi / 60)
+
+
+def test_the_torque_falls_with_the_speed_as_a_dc_motor():
+    """Back-EMF: the force limit is τ_s·|d − ω/ω_0| at full duty d = 1 (goal far in the + direction):
+    the stall torque at rest, half of it at half the no-load speed, none at the no-load speed, and
+    more braking than driving when the joint is pushed backwards (capped at the torque limit)."""
+    table = ax12(1)
+    table.set_value("torque_enable", 1)
+    table.set_value("goal_position", 1000)
+    bank = AX12Bank([table])
+    for speed, torque in ((0.0, 1.5), (0.5 * OMEGA_MAX, 0.75), (OMEGA_MAX, 0.0), (-0.5 * OMEGA_MAX, 1.5)):
+        targets, forces = bank.update(np.zeros(1), np.array([speed]), np.zeros(1), 0.0)
+        assert targets[0] == pytest.approx(OMEGA_MAX) and forces[0] == pytest.approx(torque, abs=1e-9), speed
+    table.set_value("torque_limit", 512)  # duty d = 512/1023: no-load speed d·ω_0, and above it the motor brakes
+    d = 512 / 1023
+    for speed, torque in ((0.0, 1.5 * d), (0.25 * OMEGA_MAX, 1.5 * (d - 0.25)), (d * OMEGA_MAX, 0.0),
+                          (0.75 * OMEGA_MAX, 1.5 * (0.75 - d)), (-OMEGA_MAX, 1.5 * d)):
+        targets, forces = bank.update(np.zeros(1), np.array([speed]), np.zeros(1), 0.0)
+        assert forces[0] == pytest.approx(torque, abs=1e-9), speed
 
 
 def test_wheel_mode(stand):
@@ -362,18 +382,20 @@ def test_overload_injection_and_real_overload(stand):
     assert t.alarms == 0 and t.value("alarm_shutdown") == 36
 
 
-def test_a_servo_at_its_torque_limit_for_a_second_overloads(spider):
-    spider.reset()
-    enable_all(spider)
-    spider.step(0.3)
-    t = spider.tables[9]  # the middle left hip pitch carries ≈ 0.2 Nm: a 40/1023 torque limit gives 0.06 Nm
-    t.set_value("torque_limit", 40)
-    spider.step(0.8)
-    assert not t.alarms & ERR_OVERLOAD and t.value("torque_limit") == 40
-    assert t.value("present_load") & 0x3FF == pytest.approx(40, abs=2)  # saturated
-    spider.step(0.5)
+def test_a_servo_at_its_torque_limit_for_a_second_overloads(stand):
+    stand.reset()
+    enable_all(stand)
+    stand.step(0.3)
+    t = stand.tables[9]  # the middle left hip pitch, its CW limit opened: the goal lies beyond the bracket's stop
+    t.set_value("torque_limit", 100)
+    t.set_value("cw_angle_limit", 0)
+    t.set_value("goal_position", 0)
+    stand.step(0.8)
+    assert not t.alarms & ERR_OVERLOAD and t.value("torque_limit") == 100
+    assert t.value("present_load") & 0x3FF == pytest.approx(100, abs=2)  # saturated: pressing on the stop
+    stand.step(0.5)
     assert t.alarms & ERR_OVERLOAD and t.value("torque_limit") == 0
-    assert spider.tables[11].alarms == 0
+    assert stand.tables[11].alarms == 0
 
 
 # ------------------------------------------------------------------------------------------
@@ -396,6 +418,8 @@ def test_ir_reading_at_the_start_and_with_wall_gain():
     readings = {}
     for gain in (1.0, 2.0):
         with BioloidWorld("king-spider", wall_gain=gain, seed=3) as world:
+            hold_pose(world)  # standing still: a limp robot sinks and tilts the ray
+            world.step(0.3)
             values = []
             for _ in range(50):
                 world.step(0.01)
@@ -445,6 +469,22 @@ def walk(world: BioloidWorld, seconds: float, period: float = 0.02) -> tuple[lis
         irs.append(world.tables[100].value("ir_center"))
         dists.append(world.distance_to_wall())
     return irs, dists
+
+
+@pytest.mark.parametrize("q1_deg", [-60, 60])
+def test_middle_and_rear_legs_swung_together_keep_the_spider_level(spider, q1_deg):
+    """q1 swings the four middle and rear legs together (SPEC §4): slowly, so this is statics.
+    Their feet stay on both sides of the centre of mass, so the body stays level; with a short
+    body and sideways rear legs, 45° forward already sat the robot back on its rear edge."""
+    spider.reset()
+    enable_all(spider)
+    for dxl_id, (dof, sign) in KS_COUPLING.items():
+        if dof == 1:
+            spider.tables[dxl_id].set_value("moving_speed", 100)  # 11 rpm
+            set_goal(spider, dxl_id, sign * q1_deg * DEG)
+    spider.step(2.5)
+    assert present(spider, 3) == pytest.approx(q1_deg * DEG, abs=5 * DEG)
+    assert spider.tilt() < 10 * DEG
 
 
 def test_tripod_gait_walks_to_the_wall(spider):
