@@ -28,13 +28,15 @@ Per servo, with U = 0.0051133 rad per raw unit, τ_s = 1.5 Nm (stall torque) and
     the margin.
 
   The motor is a PyBullet ``VELOCITY_CONTROL`` motor (an implicit velocity constraint,
-  stable at 240 Hz, SPEC §3.1) with that target speed and a force limit that falls with
-  the speed as a DC motor's torque does (back-EMF): ``τ_s·|s·d − ω/ω_0|``, s the direction
-  of the goal and d the duty, capped at the torque limit. So the torque is ``τ_s·d`` at
-  rest, none at the no-load speed ``d·ω_0``, and a servo driven backwards brakes with more;
-  the mechanical power peaks at ``τ_s·ω_0/4`` ≈ 2.3 W. (A motor whose full torque lasts up
-  to full speed has four times that power at half speed and more near full speed: that
-  made the virtual King Spider kick itself off the floor.) So an unloaded
+  stable at 240 Hz, SPEC §3.1) with that target speed and a force limit ``τ_s·d`` (d the
+  duty) that falls with the speed toward the goal, as a DC motor's torque does (back-EMF):
+  above a = ω/ω_0 = 0.2 it is ``τ_s·d·(1 − a)/0.8``, none at the no-load speed. The
+  mechanical power at full duty then peaks at 0.3·τ_s·ω_0 ≈ 2.8 W, near the exact
+  ``τ_s·(1 − a)`` law's 2.3 W. (A motor whose full torque lasts up to full speed has more
+  than twice that power at half speed: it made the virtual King Spider kick itself off the
+  floor.) The full torque up to 0.2·ω_0 is a choice: the exact law also at low speed made
+  six legs that fight each other through the floor ratchet a standing robot backwards,
+  12 mm in 3 s, where the real AX-12's gear friction holds it. So an unloaded
   servo runs to its goal as a P controller, and a loaded one settles where the available
   torque equals the load: under a static load τ_L > punch it sags by
   ``margin + slope·(τ_L/τ_s − punch/1023)`` units, as compliance does on the real servo
@@ -110,6 +112,7 @@ except ImportError:  # pragma: no cover - numba is a project dependency; plain P
 U = 0.0051133  # rad per raw position unit
 TAU_STALL = 1.5  # Nm, AX-12 stall torque
 OMEGA_MAX = 59.0 * 2 * math.pi / 60  # rad/s: the data sheet's no-load speed at 12 V (moving_speed 0)
+BACK_EMF_FROM = 0.2  # fraction of OMEGA_MAX below which a servo keeps its full torque
 SPEED_UNIT = 0.111 * 2 * math.pi / 60  # rad/s per moving/present speed unit
 LOAD_UNIT = TAU_STALL / 1023.0  # Nm per present_load unit
 AMBIENT_C = 30.0
@@ -267,10 +270,11 @@ def _servo_kernel(q, v, tau, dt, P, S, O, block):
                 speed = P[P_VMAX, i]
             O[O_TARGET, i] = sgn * speed
         S[S_DUTY, i] = duty
-        # DC motor: the torque the duty gives falls with the speed (back-EMF), τ = τ_s·(d − ω/ω_0)
-        force = abs(sgn * duty - v[i] / OMEGA_MAX)
-        if force > dmax:
-            force = dmax
+        # back-EMF: above a fifth of the no-load speed toward the goal, the torque falls to none at it
+        along = sgn * v[i] / OMEGA_MAX
+        force = duty
+        if along > BACK_EMF_FROM:
+            force = duty * (1.0 - along) / (1.0 - BACK_EMF_FROM) if along < 1.0 else 0.0
         O[O_FORCE, i] = force * 1.5
     return voltage
 
