@@ -40,7 +40,7 @@ def test_dinosaur_matches_spec():
     by_id = {s.id: s for s in d.servos}
     assert (by_id[15].dof, by_id[15].gain) == (0, 3.0) and (by_id[14].dof, by_id[14].gain) == (1, 1.0)
     assert by_id[13].dof is None and (by_id[2].dof, by_id[2].gain) == (2, 1.0)
-    assert d.operator_reports_falls and not load_description("king-spider").operator_reports_falls
+    assert d.operator_reports_falls and load_description("king-spider").operator_reports_falls  # its fall: a turn-over
 
 
 def test_observe_inverts_the_coupling_for_sensed_servos():
