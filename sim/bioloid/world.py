@@ -13,7 +13,7 @@ face. The robot's surfaces have high friction (feet 1.0, so foot–floor contact
 PyBullet multiplies the two coefficients), no default link damping, inertia from the URDF.
 
 Physics: ``physics_dt`` = 1/240 s, the sequential-impulse solver with ``solver_iterations``
-(default 10) iterations, AX-12 motors as PyBullet ``VELOCITY_CONTROL`` motors driven by
+(default 20) iterations, AX-12 motors as PyBullet ``VELOCITY_CONTROL`` motors driven by
 :class:`~sim.bioloid.actuators.AX12Bank` (stable at this step, SPEC §3.1). Each physics step:
 commands are read from the tables, motor targets are set, PyBullet steps, then every servo
 table is updated (present position/speed/load/voltage/temperature/moving, alarms, alarm
@@ -47,8 +47,10 @@ robot hangs 15 cm above the floor on a stand, base fixed: for calibration and te
 ``ir_noise`` (σ of the IR/light noise) and ``settle_time``.
 
 Speed: :func:`realtime_factor` measures simulated seconds per wall second. The King Spider
-holding a pose runs at about 20–26× real time on one core of this 2-core machine
-(``physics_dt`` 1/240 s, 10 solver iterations; PyBullet's step is ≈ 125 µs of the ≈ 180 µs per
+holding a pose runs at about 20–24× real time on one core of this 2-core machine
+(``physics_dt`` 1/240 s, 20 solver iterations; 10 are 9 % faster, but with them the six
+loaded feet of a standing King Spider chatter, and the robot crept backwards by up to 45 mm
+in 5 s; PyBullet's step is ≈ 125 µs of the ≈ 180 µs per
 step). At 1/120 s the velocity servos chatter and the Dinosaur does not stand, so 1/240 s is the
 default.
 """
@@ -87,7 +89,7 @@ class BioloidWorld:
     """A King Spider or Dinosaur on a floor in front of a wall (see the module docstring)."""
 
     def __init__(self, robot: str = "king-spider", *, wall_distance: float = 0.4, physics_dt: float = 1 / 240,
-                 wall_gain: float = 1.0, seed: int = 0, solver_iterations: int = 10, fixed_base: bool = False,
+                 wall_gain: float = 1.0, seed: int = 0, solver_iterations: int = 20, fixed_base: bool = False,
                  ir_noise: float = 2.0, settle_time: float = 0.3) -> None:
         if not physics_dt > 0:
             raise ValueError(f"physics_dt must be > 0, got {physics_dt}")

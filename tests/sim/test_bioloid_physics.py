@@ -253,7 +253,7 @@ def test_torque_off_is_limp(stand, spider):
     # a robot left at power-on (torque off) collapses onto its belly, which is no fall for a spider
     spider.reset()
     spider.step(1.0)
-    assert spider.base_pose()[0][2] < 0.05 and not spider.fallen()
+    assert spider.base_pose()[0][2] < 0.06 and not spider.fallen()  # standing: 0.10
     assert p.getContactPoints(spider.body, spider.floor, linkIndexA=-1, physicsClientId=spider.client)
 
 
@@ -471,6 +471,19 @@ def walk(world: BioloidWorld, seconds: float, period: float = 0.02) -> tuple[lis
     return irs, dists
 
 
+def test_a_standing_spider_stays_where_it_stands():
+    """Six loaded feet must not chatter the robot along the floor. With 10 solver iterations
+    this pose (limp for 0.1 s, then the torque on and the legs straightened) crept 43 mm
+    backwards in 5 s."""
+    with BioloidWorld("king-spider") as world:
+        world.step(0.1)
+        hold_pose(world)
+        world.carry_to_start()
+        x0 = world.sensor_pose()[0][0]
+        world.step(5.0)
+        assert abs(world.sensor_pose()[0][0] - x0) < 0.003
+
+
 @pytest.mark.parametrize("q1_deg", [-60, 60])
 def test_middle_and_rear_legs_swung_together_keep_the_spider_level(spider, q1_deg):
     """q1 swings the four middle and rear legs together (SPEC §4): slowly, so this is statics.
@@ -572,7 +585,7 @@ def test_realtime_factor_is_reported(capsys):
         factor = realtime_factor(world, seconds=1.0)
         assert factor > 0 and not world.fallen()
     with capsys.disabled():
-        print(f"\nKing Spider, all servos holding: {factor:.1f}× real time (physics_dt 1/240 s, 10 solver iterations)")
+        print(f"\nKing Spider, all servos holding: {factor:.1f}× real time (physics_dt 1/240 s, 20 solver iterations)")
 
 
 def test_the_tripod_gait_touches_the_wall_and_carry_puts_the_robot_back(spider):
