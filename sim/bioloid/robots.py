@@ -77,12 +77,13 @@ legs are mounted 30° back. A shorter body tipped over: with the hips 7 cm apart
 leg mounted sideways, swinging q1 45° forward put all four middle and rear feet ahead of
 the centre of mass, and the body sat back on its rear edge. Uniformly random DCOB actions
 (3 seeds × 4 episodes of 50 s, measured) then turned that robot over in 12 of 12 episodes,
-after 7 s on average; this one turned over in 2 of 12.
+after 5 s on average; this one turned over in 4 of 12, after 23 s on average, and touched
+the wall in 7.
 
 Collisions: links touch the floor and the wall, not each other. This is a known gap. With
 PyBullet's self-collision on, DCOB's targets at the joint limits (hip yaws at ±90°, hip
 pitches at ±90°) jam the box-shaped legs against each other and the body, and most
-episodes ended in an AX-12 overload shutdown (8 of 12 random episodes with this layout).
+episodes ended in an AX-12 overload shutdown (10 of 12 random episodes with this layout).
 The box-shaped legs here are fatter than the real thin frames, and the real geometry that
 would settle this is not published. A turn-over is the King Spider's fall (``fall_tilt_deg``
 90°, no fall links: its belly on the floor is no fall), which the operator reports with the
