@@ -3,8 +3,7 @@ models, and the world, driven through the control tables as the emulated bus dri
 
 Tolerances (stated once here): a servo on the stand reaches its goal within 1.5° (raw
 quantisation 0.15° + compliance margin 0.29° + the sag of a light leg); standing on the floor
-within 3.5° (compliance under the body's weight), and knees within 10° (six feet that friction
-holds fight each other through the floor); a speed limit holds within 5 %.
+within 3.5° (compliance under the body's weight); a speed limit holds within 5 %.
 """
 from __future__ import annotations
 
@@ -231,9 +230,8 @@ def test_goal_positions_move_the_standing_robot(spider):
     for dxl_id, goal in goals.items():
         set_goal(spider, dxl_id, goal)
     spider.step(1.0)
-    for leg, (yaw, pitch, knee, side) in LEGS.items():  # friction holds the feet: the knees take their fight
-        assert present(spider, pitch) == pytest.approx(goals[pitch], abs=3.5 * DEG), pitch
-        assert present(spider, knee) == pytest.approx(goals[knee], abs=10 * DEG), knee
+    for dxl_id, goal in goals.items():
+        assert present(spider, dxl_id) == pytest.approx(goal, abs=3.5 * DEG), dxl_id
     assert spider.base_pose()[0][2] > z0 + 0.01
     assert not spider.fallen()
 
