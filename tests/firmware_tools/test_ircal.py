@@ -144,6 +144,7 @@ def test_calibration_recovers_the_virtual_sensor_curve(vb, spawn, tmp_path):
 
 
 def test_dry_run_json_asks_for_the_distances(vb, spawn, tmp_path):
+    stand(vb)
     stdout = tmp_path / "out.json"
     s = spawn("ir-calibrate", "--dry-run", "--json", "--samples", "10", "--latency-ms", "50", stdout=stdout)
     s.answer(r"distances from the AX-S1's face to the wall, in cm", "12, 20,30")
@@ -155,6 +156,7 @@ def test_dry_run_json_asks_for_the_distances(vb, spawn, tmp_path):
 
 
 def test_saturation_is_refused_and_nothing_written(vb, spawn, tmp_path):
+    stand(vb)
     s = spawn("ir-calibrate", "--distances", "3,10,20", "--samples", "5", "--latency-ms", "50",
               "--out", str(tmp_path / "x.toml"))
     assert calibrate(vb, s) == 1, s.text
