@@ -88,7 +88,7 @@ def build_parser() -> argparse.ArgumentParser:
                     "the joint limits. Without --port the virtual King Spider (or Dinosaur) is started in its own "
                     "process (`sim bioloid`). Every run is logged to msgpack with checkpoints; --resume LOG "
                     "continues it. Operator keys (in a terminal): [s] start, [w] touched the wall, [f] fell, "
-                    "[a] abort the episode (turned over, stuck), [p] pause, [c] checkpoint, [q] quit safely, "
+                    "[a] abort the episode (stuck; no penalty), [p] pause, [c] checkpoint, [q] quit safely, "
                     "[space] emergency torque off.",
         formatter_class=argparse.RawDescriptionHelpFormatter,
         epilog="examples:\n"
@@ -125,7 +125,8 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--wall-distance", type=float, default=0.4,
                      help="the virtual robot's start: metres from the AX-S1 to the wall; before each episode the "
                           "virtual operator carries the robot back there, and it presses 'touched the wall' when the "
-                          "robot does and 'abort' when it has turned over; ignored with --port (default: 0.4)")
+                          "robot does and 'fell' when it has turned over (or 'abort', for a description without a fall "
+                          "penalty); ignored with --port (default: 0.4)")
     run.add_argument("--max-temperature", type=int, default=65,
                      help="a servo at this temperature (°C) pauses learning and relaxes the robot (default: 65)")
     run.add_argument("--max-overloads", type=int, default=3,

@@ -10,9 +10,10 @@ torque limit back; a few episodes in a row that overload before their first acti
 run. Torque is switched off on every way out. On the virtual robot a
 :class:`~onboard.runtime.virtual.VirtualOperator` stands in for the person: it carries the
 robot back in front of the wall before each episode (straightening its legs), presses
-"touched the wall", "abort" when the robot has turned over (a problem that ends the paper's
-episodes) and, where the robot's description says the operator reports falls, "fell". An aborted episode keeps its return and is not terminal: the
-learner bootstraps from where it stopped, as at the time limit.
+"touched the wall", "fell" where the robot's description says the operator reports falls
+(the King Spider's fall is a turn-over), and otherwise "abort" when the robot has turned over
+(a problem that ends the paper's episodes). An aborted episode keeps its return and is not
+terminal: the learner bootstraps from where it stopped, as at the time limit.
 
 The tick reads only what learning needs (the sensed joints and the IR). Health polling (one
 servo temperature) happens after the tick's work, in the idle rest of the period, and only

@@ -34,9 +34,10 @@ Per servo, with U = 0.0051133 rad per raw unit, τ_s = 1.5 Nm (stall torque) and
   mechanical power at full duty then peaks at 0.3·τ_s·ω_0 ≈ 2.8 W, near the exact
   ``τ_s·(1 − a)`` law's 2.3 W. (A motor whose full torque lasts up to full speed has more
   than twice that power at half speed: it made the virtual King Spider kick itself off the
-  floor.) The full torque up to 0.2·ω_0 is a choice: the exact law also at low speed made
-  six legs that fight each other through the floor ratchet a standing robot backwards,
-  12 mm in 3 s, where the real AX-12's gear friction holds it. So an unloaded
+  floor.) The full torque up to 0.2·ω_0 is a choice, made while the world ran 10 solver
+  iterations: then the exact law also at low speed ratcheted a standing robot backwards,
+  12 mm in 3 s. With the 20 iterations of today the exact law holds it too (< 1 mm in 5 s),
+  but the King Spider's learning figures were measured with this one, so it stays. So an unloaded
   servo runs to its goal as a P controller, and a loaded one settles where the available
   torque equals the load: under a static load τ_L > punch it sags by
   ``margin + slope·(τ_L/τ_s − punch/1023)`` units, as compliance does on the real servo

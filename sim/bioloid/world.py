@@ -48,10 +48,9 @@ robot hangs 15 cm above the floor on a stand, base fixed: for calibration and te
 
 Speed: :func:`realtime_factor` measures simulated seconds per wall second. The King Spider
 holding a pose runs at about 20–24× real time on one core of this 2-core machine
-(``physics_dt`` 1/240 s, 20 solver iterations; 10 are 9 % faster, but with them the six
-loaded feet of a standing King Spider chatter, and the robot crept backwards by up to 45 mm
-in 5 s; PyBullet's step is ≈ 125 µs of the ≈ 180 µs per
-step). At 1/120 s the velocity servos chatter and the Dinosaur does not stand, so 1/240 s is the
+(``physics_dt`` 1/240 s, 20 solver iterations). 10 iterations are 9 % faster, but with them
+the six loaded feet of a standing King Spider chatter, and the robot crept backwards by up
+to 45 mm in 5 s. At 1/120 s the velocity servos chatter and the Dinosaur does not stand, so 1/240 s is the
 default.
 """
 from __future__ import annotations
