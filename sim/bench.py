@@ -10,7 +10,9 @@
 ``sim bench --humanoid`` (:func:`humanoid`) times humanoid learning instead, with
 ``sim.humanoid.bench.learning_speed`` in fresh processes: two seeds one after the other in one
 process, then the same two seeds in two processes at once, and projects the core-hours of the
-paper's full protocol from the measured speed.
+reproduction protocol (``sim.humanoid.protocol``: Fig. 8 and the turning task, 5 runs × 1 000
+episodes) and the paper's (15 runs) from the measured speed. Each process also times its physics
+alone on the same world (``physics_only_rtf``): the learning's share of the time is their ratio.
 """
 from __future__ import annotations
 
@@ -23,9 +25,10 @@ from concurrent.futures import ProcessPoolExecutor
 
 import numpy as np
 
+from sim.humanoid import protocol
+
 KING_SPIDER_SENSED = (1, 3, 7, 9, 15)  # SPEC §4: x = q at IDs 1, 3, 7, 9, 15
-PROTOCOL_RUNS = 15  # per condition and method (Sect. 7.1)
-PROTOCOL_EPISODES = 1000  # per run, as the curves of Fig. 8 run
+PAPER_RUNS = 15  # per condition and method (Sect. 7.1)
 IR_ID = 100
 ADDR_RETURN_DELAY, ADDR_TORQUE_ENABLE, ADDR_GOAL, ADDR_PRESENT = 5, 24, 30, 36
 ADDR_IR_CENTER = 27
@@ -112,7 +115,7 @@ def _timed_learning(job: tuple[str, str, int, int]) -> dict:
 def humanoid(condition: str = "5dof-grid", method: str = "dcob", episodes: int = 20) -> dict:
     """Learning speed per core, the speed-up of 2 processes over 1 on the same work (seeds 0 and 1,
     ``episodes`` timed episodes each after a warm-up one) and the projected protocol."""
-    from sim.conditions import CONDITIONS, condition as find_condition
+    from sim.conditions import condition as find_condition
     from sim.humanoid.tasks import default_task, task
 
     max_time = task(default_task(find_condition(condition).n_dof)).max_time
@@ -127,20 +130,26 @@ def humanoid(condition: str = "5dof-grid", method: str = "dcob", episodes: int =
     # from the first timed start to the last end: the two timed spans need not start together
     two_process_wall = max(r["ended"] for r in side_by_side) - min(r["ended"] - r["wall_s"] for r in side_by_side)
     rtf = simulated / cpu
+    physics_only = sum(r["physics_only_rtf"] for r in alone) / len(alone)
     report = {"condition": condition, "method": method, "seeds": 2, "episodes_per_seed": episodes,
               "physics_dt": alone[0]["physics_dt"], "mean_episode_s": simulated / (2 * episodes),
-              "rtf_per_core": rtf, "rtf_wall_one_process": simulated / one_process_wall,
+              "rtf_per_core": rtf, "physics_only_rtf": physics_only, "learning_to_physics_ratio": rtf / physics_only,
+              "rtf_wall_one_process": simulated / one_process_wall,
               "episodes_per_hour_per_core": 3600 * 2 * episodes / cpu,
               "full_episode_s": max_time, "full_episodes_per_hour_per_core": 3600 * rtf / max_time,
               "one_process_wall_s": one_process_wall, "two_process_wall_s": two_process_wall,
               "two_process_speedup": one_process_wall / two_process_wall, "cores": os.cpu_count()}
-    pairs = sum(len(c.methods) for c in CONDITIONS)
-    total = pairs * PROTOCOL_RUNS * PROTOCOL_EPISODES
-    report["protocol"] = {"conditions": len(CONDITIONS), "condition_methods": pairs, "runs": PROTOCOL_RUNS,
-                          "episodes_per_run": PROTOCOL_EPISODES, "episodes": total,
-                          "core_hours_full_episodes": total / report["full_episodes_per_hour_per_core"],
-                          "core_hours_measured_mean": total / report["episodes_per_hour_per_core"]}
+    report["protocol"] = _projection(report, protocol.runs_in_protocol(), len(protocol.FIG8))
+    report["paper_protocol"] = _projection(report, protocol.runs_in_protocol(PAPER_RUNS), len(protocol.FIG8))
     return report
+
+
+def _projection(report: dict, runs: int, panels: int) -> dict:
+    """Core-hours of ``runs`` runs of ``protocol.EPISODES`` episodes at the measured speed."""
+    episodes = runs * protocol.EPISODES
+    return {"panels": panels, "runs": runs, "episodes_per_run": protocol.EPISODES, "episodes": episodes,
+            "core_hours_full_episodes": episodes / report["full_episodes_per_hour_per_core"],
+            "core_hours_measured_mean": episodes / report["episodes_per_hour_per_core"]}
 
 
 def humanoid_main(condition: str, method: str, episodes: int, as_json: bool) -> int:
@@ -158,17 +167,19 @@ def humanoid_main(condition: str, method: str, episodes: int, as_json: bool) -> 
     if as_json:
         print(json.dumps(r, indent=2))
         return 0
-    p = r["protocol"]
     print(f"humanoid learning, {condition} {method}, from a fresh learner: 2 seeds x {episodes} episodes, mean "
           f"{r['mean_episode_s']:.2f} s simulated, physics step {r['physics_dt'] * 1e3:g} ms")
     print(f"real-time factor per core: {r['rtf_per_core']:.1f}x (simulated s per CPU s; "
           f"{r['rtf_wall_one_process']:.1f}x of wall time in one process)")
+    print(f"physics alone (stepSimulation, the start pose held): {r['physics_only_rtf']:.1f}x; learning runs at "
+          f"{r['learning_to_physics_ratio']:.2f} of it (the agent and the Python around the physics take the rest)")
     print(f"episodes per hour per core: {r['episodes_per_hour_per_core']:,.0f} at the measured mean, "
           f"{r['full_episodes_per_hour_per_core']:,.0f} of full {r['full_episode_s']:g} s episodes")
     print(f"the same work in 2 processes: {r['two_process_speedup']:.2f}x the speed of 1 process "
           f"({r['one_process_wall_s']:.1f} s vs {r['two_process_wall_s']:.1f} s; {r['cores']} cores)")
-    print(f"paper's protocol ({p['conditions']} conditions, their {p['condition_methods']} methods of Table 2, "
-          f"{p['runs']} runs, {p['episodes_per_run']} episodes = {p['episodes']:,} episodes): "
-          f"{p['core_hours_full_episodes']:,.0f} core-hours of full episodes, "
-          f"{p['core_hours_measured_mean']:,.0f} at the measured mean episode")
+    for key, name in (("protocol", "the reproduction protocol"), ("paper_protocol", "the paper's protocol")):
+        p = r[key]
+        print(f"{name} ({p['panels']} panels of Fig. 8 and the turn, {p['runs']} runs x {p['episodes_per_run']:,} "
+              f"episodes = {p['episodes']:,} episodes): {p['core_hours_full_episodes']:,.0f} core-hours of full "
+              f"episodes, {p['core_hours_measured_mean']:,.0f} at the measured mean episode")
     return 0

@@ -23,8 +23,6 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-import pybullet as p
-
 from onboard.actions import Motion
 from sim.conditions import CONTROL_PERIOD, Condition, condition as find_condition, state_names
 from sim.humanoid import model
@@ -81,7 +79,7 @@ class ActionInfo:
 class HumanoidEnv:
     def __init__(self, condition: str | Condition, task: str | Task | None = None, *,
                  physics_dt: float | None = None, physics: PhysicsConfig = PhysicsConfig(),
-                 servo: ServoConfig = ServoConfig(), touch: TouchConfig = TouchConfig()) -> None:
+                 servo: ServoConfig = ServoConfig(), touch: TouchConfig = TouchConfig(), visual: bool = True) -> None:
         cond = find_condition(condition) if isinstance(condition, str) else condition
         self.task: Task = find_task(task or default_task(cond.n_dof)) if not isinstance(task, Task) else task
         if physics_dt is not None:
@@ -99,7 +97,7 @@ class HumanoidEnv:
         self._fall_names = tuple(dict.fromkeys(n for f in self.task.falls for n in f.links))
         self._fall_links = [link_index(n) for n in self._fall_names]
         self._fall_groups = [[self._fall_names.index(n) for n in f.links] for f in self.task.falls]
-        self.world = HumanoidWorld(physics, servo)
+        self.world = HumanoidWorld(physics, servo, visual=visual)
         self.touch = TouchFilter(len(self._fall_links), physics.dt, touch)
         self.periods = 0
         self.episode_return = 0.0
@@ -135,20 +133,16 @@ class HumanoidEnv:
         x = self._x
         n = 0
         while n < motion.n_periods and end is None:
-            q_target = np.clip(dof.joints(motion.target(n, x)), _LOWER, _UPPER)
+            q_target = np.minimum(np.maximum(dof.joints(motion.target(n, x)), _LOWER), _UPPER)
             for _ in range(self.substeps):
                 world.step(q_target)
-                _, orn, lin, ang = world.base()
-                m = p.getMatrixFromQuaternion(orn)
+                _, (qx, qy, qz, qw), lin, ang = world.base()
+                ez = (2 * (qx * qz + qw * qy), 2 * (qy * qz - qw * qx))  # the body's z axis: the rotation's 3rd column
                 u = dof.dofs(world.tau)
-                rates = task.rate(lin, ang, (m[2], m[5]), math.sqrt(u.dot(u)))
+                rates = task.rate(lin, ang, ez, math.sqrt(u.dot(u)))
                 terms = [a + r * dt for a, r in zip(terms, rates)]
                 if self._fall_links:
-                    touching = self.touch.update(world.touching(self._fall_links))
-                    for g, (fall, members) in enumerate(zip(task.falls, self._fall_groups)):
-                        if not charged[g] and any(touching[i] for i in members):  # r_fd once per action
-                            charged[g] = True
-                            lump += fall.penalty
+                    lump += self._charge_falls(charged)
             n += 1
             self.periods += 1
             x = self._state()
@@ -160,8 +154,19 @@ class HumanoidEnv:
         reward = sum(terms) - lump
         self.episode_return += reward
         info = ActionInfo(n * CONTROL_PERIOD, dict(zip(TERMS, terms)),
-                          tuple(f.links for f, c in zip(task.falls, charged) if c), lump, end, self.t)
+                          tuple(f.links for f, c in zip(self.task.falls, charged) if c), lump, end, self.t)
         return reward, x.copy(), end is not None, info
+
+    def _charge_falls(self, charged: list[bool]) -> float:
+        """Advance the touch filters by one physics step; the penalties of the falls that began
+        now, each at most once per action (r_fd of eq. 9 and 15), marking them in ``charged``."""
+        touching = self.touch.update(self.world.touching(self._fall_links))
+        penalty = 0.0
+        for g, (fall, members) in enumerate(zip(self.task.falls, self._fall_groups)):
+            if not charged[g] and any(touching[i] for i in members):
+                charged[g] = True
+                penalty += fall.penalty
+        return penalty
 
     def close(self) -> None:
         self.world.close()

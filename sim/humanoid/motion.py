@@ -66,7 +66,7 @@ def humanoid_random_motion(n_samples: int, seed: int = 0, *, condition: str = "5
     # no reward and no fall penalty: only the time limit ends an episode
     task = Task("random-motion", starts[0], torque_cost=0.0, max_time=episode_time, min_return=-math.inf)
     hold_periods = (max(1, round(hold[0] / CONTROL_PERIOD)), max(1, round(hold[1] / CONTROL_PERIOD)))
-    with HumanoidEnv(condition, task) as env:
+    with HumanoidEnv(condition, task, visual=False) as env:
         n_dof = env.condition.n_dof
         low, high = dof_ranges(n_dof)
         velocity = np.asarray(velocity_state_indices(n_dof))

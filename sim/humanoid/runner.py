@@ -77,7 +77,7 @@ def make_env(config: RunConfig) -> HumanoidEnv:
     if config.max_episode_seconds is not None:
         task = dataclasses.replace(task, max_time=config.max_episode_seconds)
     try:
-        return HumanoidEnv(config.condition, task, physics_dt=config.physics_dt)
+        return HumanoidEnv(config.condition, task, physics_dt=config.physics_dt, visual=False)
     except ValueError as exc:  # a physics step that does not divide the control period
         raise RunError(f"{exc}; pick another --physics-dt") from None
 

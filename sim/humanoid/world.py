@@ -1,6 +1,6 @@
 """The humanoid's physical world: one PyBullet DIRECT client with a floor and the robot (SPEC §3, §3.1).
 
-    world = HumanoidWorld(PhysicsConfig(dt=0.0025), ServoConfig())
+    world = HumanoidWorld(PhysicsConfig(), ServoConfig())
     world.reset(POSES["lying"])
     world.step(q_target)                  # one physics step of the 17 servos
     world.q, world.v, world.tau           # joint angles, velocities, applied torques
@@ -14,16 +14,21 @@ link or joint damping, inertia from the URDF, self-collision between links that 
 parent and child. A start pose that would put a link into the floor (the lying pose of
 SkyAI's ODE model sinks 2 mm into ours) is lifted until it rests on it.
 
-Step and solver (measured on this model; the tests hold the first two): at the default 2.5 ms
-(two steps per 5 ms control period) with the Dantzig LCP solver the joints stay within
-0.0033 rad of a 5 µs explicit-PD reference, and a scripted 2 s crawl returns within 0.22 of
-its 0.625 ms value; over random-target rollouts the returns agree with finer steps in the
-mean. Bullet's sequential-impulse solver at 50 iterations lets the robot sag and fall at
-this step (it agrees only below ≈ 0.5 ms). The lying 4-DoF tasks are the most sensitive: a
-robot balanced on two rolling contacts (a hip sphere and a forearm) can spin up faster at
-coarse steps (seen at 1–2.5 ms in one of eight random rollouts); the median per-rollout
-return difference to 0.625 ms is 1.5 at 2.5 ms and 2.2 at 5 ms, which also tracks to
-only 0.01 rad. So 2.5 ms, not 5 ms, although 5 ms runs twice as fast.
+Step and solver (measured on this model; tests/sim/test_humanoid_env.py and
+test_humanoid_control.py hold the first three against a 0.625 ms, 50-iteration reference):
+the default is one 5 ms step per control period with the Dantzig LCP solver at 20 iterations.
+The joints stay within 0.0037 rad of a 5 µs explicit-PD reference (2.5 ms: 0.0033); a scripted
+2 s crawl returns within 0.16 of the reference (2.5 ms, 50 iterations, the old default: 0.22);
+the first two falls of scripted falling rollouts land in the same actions within 0.025 s; over
+random-target rollouts the returns agree in the mean. What 5 ms costs: after a fall the
+rollouts are chaotic, so single random rollouts differ from the reference by several units of
+return at 5 ms as at 2.5 ms, and faster motions track to 0.010 rad instead of 0.003. What it
+buys: the physics runs 2× faster per simulated second, and 20 iterations instead of 50 make a
+standing robot's step 1.8× cheaper at no loss in these tests (10 iterations let a standing
+robot tip over). Bullet's sequential-impulse solver at 50 iterations lets the robot sag and
+fall (it agrees only below ≈ 0.5 ms). Self-collision stays on for every pair of links that are
+not parent and child (SPEC §3): switching it off entirely changed the step's cost by less than
+the run-to-run noise (±10 %), so there was nothing to gain from a pair list.
 """
 from __future__ import annotations
 
@@ -46,9 +51,9 @@ _LINK_INDEX = {"torso": -1, **{j.child: j.index for j in model.JOINTS}}  # URDF 
 
 @dataclass(frozen=True)
 class PhysicsConfig:
-    dt: float = 0.0025  # s; the 5 ms control period must be a whole number of steps
+    dt: float = 0.005  # s; the 5 ms control period must be a whole number of steps
     solver: str = "dantzig"  # exact LCP solves (SPEC §3.1 C); "si": Bullet's sequential impulse
-    solver_iterations: int = 50
+    solver_iterations: int = 20  # see the module doc: 50 costs a standing robot 1.8x the time, no more accuracy
     floor_friction: float = 2.0
     fixed_base: bool = False  # hang the torso 0.5 m above the floor (control tests)
 
@@ -82,14 +87,19 @@ def link_index(name: str) -> int:
 
 
 class HumanoidWorld:
-    def __init__(self, physics: PhysicsConfig = PhysicsConfig(), servo: ServoConfig = ServoConfig()) -> None:
+    """``visual=False`` loads the robot without visual shapes (nothing to render, a faster
+    rebuild); the physics is the same either way."""
+
+    def __init__(self, physics: PhysicsConfig = PhysicsConfig(), servo: ServoConfig = ServoConfig(), *,
+                 visual: bool = True) -> None:
         self.physics, self.servo_config = physics, servo
-        self._urdf = str(model.urdf_path())
+        self._urdf = str(model.urdf_path(visual))
         self._joints = list(range(model.N_JOINTS))
         self.client = p.connect(p.DIRECT)
         self.body = self.floor = -1
         self.servos: Servos | None = None
         self.q = self.v = self.tau = np.zeros(model.N_JOINTS)
+        self._base: tuple[tuple, tuple, tuple, tuple] = ((0.0,) * 3, (0.0, 0.0, 0.0, 1.0), (0.0,) * 3, (0.0,) * 3)
 
     def reset(self, pose: model.Pose) -> None:
         c, cfg = self.client, self.physics
@@ -118,33 +128,38 @@ class HumanoidWorld:
                 p.resetBasePositionAndOrientation(self.body, (base[0], base[1], base[2] - lowest), (x, y, z, w),
                                                   physicsClientId=c)
         self.servos = Servos(self.servo_config, c, self.body, self._joints, cfg.dt)
-        self._read_joints()
+        self.refresh()
         self.tau = np.zeros(model.N_JOINTS)
 
-    def _read_joints(self) -> None:
-        states = p.getJointStates(self.body, self._joints, physicsClientId=self.client)
+    def refresh(self) -> None:
+        """Read the state after a physics step: joints in one batched call, the base in two, once
+        per step for everyone who asks (``step`` calls it; so must who steps the physics itself)."""
+        c = self.client
+        states = p.getJointStates(self.body, self._joints, physicsClientId=c)
         self.q = np.array([s[0] for s in states])
         self.v = np.array([s[1] for s in states])
         self.tau = self.servos.applied(np.array([s[3] for s in states]))
+        pos, orn = p.getBasePositionAndOrientation(self.body, physicsClientId=c)
+        lin, ang = p.getBaseVelocity(self.body, physicsClientId=c)
+        self._base = (pos, orn, lin, ang)
 
     def step(self, q_target: np.ndarray) -> None:
         """One physics step with the servos driving the joints towards ``q_target`` (17 angles)."""
         self.servos.command(q_target, self.q, self.v, self.tau)
         p.stepSimulation(physicsClientId=self.client)
-        self._read_joints()
+        self.refresh()
 
     def base(self) -> tuple[tuple, tuple, tuple, tuple]:
-        """Torso position, quaternion (x, y, z, w; PyBullet's order), velocity and ω (world frame)."""
-        c = self.client
-        pos, orn = p.getBasePositionAndOrientation(self.body, physicsClientId=c)
-        lin, ang = p.getBaseVelocity(self.body, physicsClientId=c)
-        return pos, orn, lin, ang
+        """Torso position, quaternion (x, y, z, w; PyBullet's order), velocity and ω (world frame),
+        as read after the last step or reset."""
+        return self._base
 
     def touching(self, links: list[int]) -> list[float]:
-        """1.0 for each link in contact with the floor (a contact point at distance ≤ 0), else 0.0."""
-        touched = {pt[3] for pt in p.getContactPoints(self.body, self.floor, physicsClientId=self.client)
-                   if pt[8] <= 0.0}
-        return [float(link in touched) for link in links]
+        """1.0 for each link in contact with the floor (a contact point at distance ≤ 0), else 0.0.
+        One query per link: a robot lying on the floor has many contacts, and only these count."""
+        c, body, floor = self.client, self.body, self.floor
+        return [float(any(pt[8] <= 0.0 for pt in p.getContactPoints(body, floor, linkIndexA=link, physicsClientId=c)))
+                for link in links]
 
     def close(self) -> None:
         if self.client >= 0:

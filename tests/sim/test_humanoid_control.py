@@ -1,9 +1,9 @@
 """The servo scheme (sim.humanoid.control): the PD law of eq. 20 as the implicit velocity-motor
-scheme at the default 2.5 ms step, against the plain explicit PD at 5 µs.
+scheme at the default 5 ms step, against the plain explicit PD at 5 µs.
 
 Stated tolerance: joint angles within 0.005 rad of the 5 µs explicit-PD reference over a
-0.235 s motion of every DoF in the air (measured: 0.0033 rad at 2.5 ms, 0.0037 rad at 5 ms;
-over 0.5 s of faster sinusoids on all 17 joints 0.0028 rad at 2.5 ms and 0.010 rad at 5 ms).
+0.235 s motion of every DoF in the air (measured: 0.0037 rad at 5 ms, 0.0033 rad at 2.5 ms;
+over 0.5 s of faster sinusoids on all 17 joints 0.010 rad at 5 ms and 0.0028 rad at 2.5 ms).
 """
 from __future__ import annotations
 
@@ -46,7 +46,7 @@ def run_in_air(dt: float, servo: ServoConfig) -> tuple[np.ndarray, np.ndarray]:
 
 
 def test_implicit_scheme_tracks_the_explicit_pd_reference():
-    q, targets = run_in_air(0.0025, ServoConfig())
+    q, targets = run_in_air(PhysicsConfig().dt, ServoConfig())
     q_ref, _ = run_in_air(5e-6, ServoConfig(scheme="explicit"))
     assert q.shape == q_ref.shape and len(q) > 40
     assert np.ptp(q_ref, axis=0).max() > 0.25  # the joints move ...

@@ -1,11 +1,14 @@
 """The humanoid environment: state, reward terms, falls, episode ends, determinism, and the
 independence of returns from the physics step.
 
-Stated tolerance: a fixed 2 s scripted 5-DoF rollout gives the same return at the default
-2.5 ms step and at 0.625 ms within 0.3 (the move term is 50·Δx, so 0.3 is 6 mm of torso
-travel; measured 0.215 of −3.85). Over random-target rollouts the mean return does not
-depend on the step either (the slow test, 8 rollouts of 3 s: paired difference −0.45 ± 0.34
-(s.e.) on returns of −34.8 ± 13.4).
+Stated tolerances, against the fine reference (0.625 ms, 50 solver iterations):
+- a fixed 2 s scripted 5-DoF rollout gives the same return at the default 5 ms step within 0.3
+  (the move term is 50·Δx, so 0.3 is 6 mm of torso travel; measured 0.16 of −3.85; the old
+  2.5 ms default: 0.22);
+- scripted rollouts that fall (5 seeds, 3 s) have their first two falls in the same actions,
+  which start within FALL_TIME_TOLERANCE of the reference's (measured: at most 0.025 s), and
+  as many falls within one (measured: 5–9 falls, the same count in 3 of 5);
+- over random-target rollouts the mean return does not depend on the step (the slow test).
 """
 from __future__ import annotations
 
@@ -28,6 +31,8 @@ from sim.humanoid.tasks import TERMS, FallPenalty, task
 from sim.humanoid.world import PhysicsConfig
 
 STEP_TOLERANCE = 0.3
+FALL_TIME_TOLERANCE = 0.05  # s
+FINE = PhysicsConfig(dt=0.000625, solver_iterations=50)  # the reference of the step tests
 CRAWL_SCRIPT = ((0.2, (1.5, 0.3, 0.3, -0.8, 0.4)), (0.2, (2.5, 0.0, -0.3, -1.5, 0.8)),
                 (0.1, (0.5, 0.5, 0.6, -0.4, -0.2)), (0.15, (1.0, -0.3, 0.0, -1.0, 0.3)))
 FACE_DOWN = model.Pose((0.0, 0.0, 0.1), (math.cos(math.pi / 4), 0.0, math.sin(math.pi / 4), 0.0), (0.0,) * 17)
@@ -241,24 +246,57 @@ def test_run_episode_drives_an_agent():
 
 # ------------------------------------------------------------------------------------------ physics step
 def test_fixed_rollout_return_does_not_depend_on_the_step():
-    returns = {}
-    for dt in (0.0025, 0.000625):
-        with HumanoidEnv("5dof-grid", "crawl", physics_dt=dt) as env:
-            returns[dt] = scripted_return(env, CRAWL_SCRIPT, 2.0)
-    assert abs(returns[0.0025]) > 1.0  # the rollout moves the robot (50·Δx)
-    assert returns[0.0025] == pytest.approx(returns[0.000625], abs=STEP_TOLERANCE)
+    returns = []
+    for physics in (PhysicsConfig(), FINE):
+        with HumanoidEnv("5dof-grid", "crawl", physics=physics) as env:
+            returns.append(scripted_return(env, CRAWL_SCRIPT, 2.0))
+    assert abs(returns[0]) > 1.0  # the rollout moves the robot (50·Δx)
+    assert returns[0] == pytest.approx(returns[1], abs=STEP_TOLERANCE)
+
+
+def random_script(cond: str, seed: int, actions: int = 30) -> list:
+    """BFTrans actions of random length toward uniformly random points of the condition's BF box."""
+    grid = condition(cond).grid
+    rng = np.random.default_rng(100 + seed)
+    return [(rng.choice([0.075, 0.1, 0.2]), rng.uniform(grid.low, grid.high)) for _ in range(actions)]
+
+
+def fall_starts(physics: PhysicsConfig, script, seconds: float) -> list[tuple[int, float]]:
+    """(action index, start time) of every action of the rollout that was charged a fall."""
+    with HumanoidEnv("5dof-grid", "crawl", physics=physics) as env:
+        x, starts, k = env.reset(), [], 0
+        while env.t < seconds - 1e-9:
+            g, q_trg = script[k % len(script)]
+            start = env.t
+            _, x, done, info = env.run(bftrans(x, 5, g, q_trg))
+            if info.falls:
+                starts.append((k, start))
+            k += 1
+            if done:
+                break
+    return starts
+
+
+@pytest.mark.parametrize("seed", range(5))
+def test_fall_events_do_not_depend_on_the_step(seed):
+    """After the first falls the rollouts are chaotic (the robot flails on the floor), so the
+    first two falls must agree and the count of falls only to within one."""
+    script = random_script("5dof-grid", seed)
+    coarse, fine = fall_starts(PhysicsConfig(), script, 3.0), fall_starts(FINE, script, 3.0)
+    assert len(fine) >= 5  # these rollouts fall, get up a little and fall again
+    assert [k for k, _ in coarse[:2]] == [k for k, _ in fine[:2]]
+    assert max(abs(a - b) for (_, a), (_, b) in zip(coarse[:2], fine[:2])) <= FALL_TIME_TOLERANCE
+    assert abs(len(coarse) - len(fine)) <= 1
 
 
 @pytest.mark.slow
 def test_random_rollout_returns_do_not_depend_on_the_step():
-    grid = condition("5dof-grid").grid
     diffs = []
     for seed in range(8):
-        rng = np.random.default_rng(100 + seed)
-        script = [(rng.choice([0.075, 0.1, 0.2]), rng.uniform(grid.low, grid.high)) for _ in range(60)]
+        script = random_script("5dof-grid", seed, actions=60)
         pair = []
-        for dt in (0.0025, 0.000625):
-            with HumanoidEnv("5dof-grid", "crawl", physics_dt=dt) as env:
+        for physics in (PhysicsConfig(), FINE):
+            with HumanoidEnv("5dof-grid", "crawl", physics=physics) as env:
                 pair.append(scripted_return(env, script, 3.0))
         diffs.append(pair[0] - pair[1])
     assert abs(np.mean(diffs)) < 3 * np.std(diffs) / math.sqrt(len(diffs)) + 0.5
@@ -267,7 +305,7 @@ def test_random_rollout_returns_do_not_depend_on_the_step():
 def test_config_and_speed_report():
     with HumanoidEnv("5dof-sprdmp", "crawl") as env:
         config = env.config.to_dict()
-    assert config["physics"]["dt"] == 0.0025 and config["servo"]["scheme"] == "implicit"
+    assert config["physics"]["dt"] == 0.005 and config["servo"]["scheme"] == "implicit"
     assert config["task"]["name"] == "crawl" and config["task"]["forward"] == 50.0
     report = learning_speed(episodes=1)
     assert report["rtf_per_core"] > 0 and report["full_episodes_per_hour_per_core"] > 0

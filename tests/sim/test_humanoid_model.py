@@ -99,7 +99,7 @@ def test_no_default_damping():
     with HumanoidWorld(PhysicsConfig(fixed_base=True)) as w:
         w.reset(model.POSES["standing"])
         p.resetJointState(w.body, 0, 0.0, 1.0, physicsClientId=w.client)  # head yaw: gravity has no moment about it
-        for _ in range(400):
+        for _ in range(round(1.0 / w.physics.dt)):  # 1 s: 1 rad, inside the head's ±π/2
             p.stepSimulation(physicsClientId=w.client)
         assert p.getJointState(w.body, 0, physicsClientId=w.client)[1] == pytest.approx(1.0, abs=1e-6)
 

@@ -48,7 +48,7 @@ def test_the_log_holds_the_whole_config_and_what_offline_reads(reference):
     header = read_log(path).header
     assert header["condition"] == "5dof-grid" and header["task"] == "crawl" and header["seed"] == 3
     assert RunConfig(**header["run"]) == CONFIG
-    assert header["env"]["task"]["max_time"] == 1.0 and header["env"]["physics"]["dt"] == 0.0025
+    assert header["env"]["task"]["max_time"] == 1.0 and header["env"]["physics"]["dt"] == 0.005
     assert header["agent_config"]["actions"]["method"] == "dcob"
     assert BFSet.from_payload(header["bfset"]).digest == header["bfset_digest"]
     assert {"pybullet", "numpy", "numba"} <= header["packages"].keys()

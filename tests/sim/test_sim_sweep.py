@@ -99,9 +99,11 @@ def test_bench_humanoid_reports_the_speeds_and_the_projected_protocol(capsys):
     report = json.loads(capsys.readouterr().out)
     assert report["two_process_speedup"] > 0 and report["rtf_per_core"] > 0 and report["cores"] >= 1
     assert report["full_episodes_per_hour_per_core"] == pytest.approx(3600 * report["rtf_per_core"] / 20)
-    protocol = report["protocol"]
-    assert (protocol["conditions"], protocol["condition_methods"], protocol["episodes"]) == (7, 34, 34 * 15 * 1000)
-    assert protocol["core_hours_full_episodes"] == pytest.approx(
-        protocol["episodes"] / report["full_episodes_per_hour_per_core"])
+    assert report["learning_to_physics_ratio"] == pytest.approx(report["rtf_per_core"] / report["physics_only_rtf"])
+    # 8 panels (7 crawls and the turn): 3 methods each, Grid5 too in 4 of them; 5 runs of 1000 episodes
+    ours, papers = report["protocol"], report["paper_protocol"]
+    assert (ours["panels"], ours["runs"], ours["episodes"]) == (8, 28 * 5, 28 * 5 * 1000)
+    assert (papers["runs"], papers["episodes"]) == (28 * 15, 28 * 15 * 1000)
+    assert ours["core_hours_full_episodes"] == pytest.approx(ours["episodes"] / report["full_episodes_per_hour_per_core"])
     assert main(["bench", "--humanoid", "--condition", "5dof-grid", "--method", "grid5"]) == 2
     assert "did not run grid5 on 5dof-grid" in capsys.readouterr().err
