@@ -1,0 +1,125 @@
+"""offline.reproduction: verdicts, comparisons and learning speed on tables with known answers;
+the panels of real (toy) logs; and notebooks/reproduction.ipynb executing on them and on the
+committed data."""
+from __future__ import annotations
+
+import importlib.util
+import shutil
+import sys
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from offline import reproduction as rp
+from offline.logs import Runs
+from sim.humanoid.protocol import FIG8
+
+_spec = importlib.util.spec_from_file_location("offline_fixtures", Path(__file__).with_name("fixtures.py"))
+fixtures = importlib.util.module_from_spec(_spec)
+sys.modules[_spec.name] = fixtures
+_spec.loader.exec_module(fixtures)
+toy_logs = fixtures.toy_logs
+NOTEBOOK_DATA = Path(__file__).resolve().parents[2] / "notebooks" / "data" / "fig8"
+
+_nb_spec = importlib.util.spec_from_file_location("notebook_runner", Path(__file__).with_name("test_notebooks.py"))
+notebook_runner = importlib.util.module_from_spec(_nb_spec)
+_nb_spec.loader.exec_module(notebook_runner)
+
+
+def synthetic(curves: dict[str, list[np.ndarray]]) -> Runs:
+    """Runs whose episode returns are given per method, one array per run."""
+    rows, runs = [], []
+    for method, per_run in curves.items():
+        for seed, returns in enumerate(per_run):
+            run = f"{method}-seed{seed}"
+            runs.append({"run": run, "condition": "panel", "method": method, "seed": seed})
+            rows += [{"run": run, "condition": "panel", "method": method, "seed": seed, "episode": e, "ret": float(r)}
+                     for e, r in enumerate(returns)]
+    return Runs(runs=pd.DataFrame(runs), episodes=pd.DataFrame(rows), actions=pd.DataFrame())
+
+
+@pytest.mark.parametrize("diff, low, high, at_least, expected", [
+    (2.0, 0.5, 3.0, False, rp.HOLDS),
+    (2.0, -0.5, 3.0, False, rp.DIRECTION),
+    (-1.0, -2.0, 0.5, False, rp.FAILS),
+    (0.0, 0.0, 0.0, False, rp.FAILS),  # a tie is not "a beats b"
+    (0.0, 0.0, 0.0, True, rp.HOLDS),  # ... but it is "a is no worse than b"
+    (-0.2, -1.0, 0.6, True, rp.DIRECTION),
+    (-2.0, -3.0, -1.0, True, rp.FAILS),
+    (np.nan, np.nan, np.nan, False, rp.UNTESTED),
+])
+def test_verdict(diff, low, high, at_least, expected):
+    assert rp.verdict(diff, low, high, at_least=at_least) == expected
+
+
+def test_compare_is_the_difference_of_the_final_means_with_an_interval():
+    # finals (mean of the last 10 episodes) 1, 2, 3 against -1, -2, -3: the difference is 4
+    runs = synthetic({"dcob": [np.r_[np.zeros(5), np.full(10, v)] for v in (1, 2, 3)],
+                      "grid3": [np.r_[np.zeros(5), np.full(10, v)] for v in (-1, -2, -3)]})
+    diff, low, high = rp.compare(runs, "dcob", "grid3", n_boot=2000)
+    assert diff == pytest.approx(4.0) and 2.0 <= low < 4.0 < high <= 6.0
+    assert np.isnan(rp.compare(runs, "dcob", "grid5")[0])
+    finals = rp.final_table({"p": runs})
+    assert finals.set_index("method").loc["dcob", ["runs", "mean", "sd"]].tolist() == pytest.approx([3, 2.0, 1.0])
+
+
+def test_learning_speed_of_a_step_follows_the_low_pass_closed_form():
+    """A step from 0 to 10 at episode 20: start 0, best final 10, mark 5; the low-pass
+    y_n = 10(1 − 0.9^(n−19)) first reaches 5 at n = 26. A flat method never does."""
+    step = np.r_[np.zeros(20), np.full(30, 10.0)]
+    runs = synthetic({"dcob": [step, step], "grid3": [np.zeros(50), np.zeros(50)]})
+    mark, first = rp.learning_speed(runs, last=10, time_constant=10, fraction=0.5)
+    start = (0.0 * 4 + 0.0 * 2) / 6  # the first 10 episodes of every run are 0
+    assert mark == pytest.approx(start + 0.5 * (10 - start))
+    assert first["dcob"] == 26.0 and np.isnan(first["grid3"])
+    mark, first = rp.learning_speed(synthetic({"dcob": [np.zeros(30)]}))
+    assert np.isnan(mark) and np.isnan(first["dcob"])  # nothing learned: no mark
+
+
+def test_paper_claims_of_a_panel():
+    seven = rp.paper_claims("7dof-sprdmp-crawl", 7, ["dcob", "wf-dcob", "grid3"])
+    assert [(c.name, c.a, c.b, c.at_least) for c in seven] == [
+        ("C1", "dcob", "grid3", False), ("C2", "dcob", "grid3", False), ("C4", "wf-dcob", "dcob", False)]
+    finals = pd.DataFrame({"panel": ["4dof-grid-crawl-4dof"] * 2, "method": ["dcob", "wf-dcob"], "mean": [1.0, 2.0]})
+    four = rp.paper_claims("4dof-grid-crawl-4dof", 4, ["dcob", "wf-dcob", "grid3", "grid5"], finals)
+    assert [(c.name, c.a, c.b, c.at_least) for c in four] == [
+        ("C1", "wf-dcob", "grid3", False), ("C1", "wf-dcob", "grid5", False), ("C2", "dcob", "grid5", False),
+        ("C4", "dcob", "wf-dcob", True)]
+    assert rp.overall([rp.HOLDS, rp.DIRECTION, rp.UNTESTED]) == rp.DIRECTION
+    assert rp.overall([rp.HOLDS, rp.FAILS]) == rp.FAILS and rp.overall([rp.UNTESTED]) == rp.UNTESTED
+
+
+@pytest.fixture(scope="module")
+def panel_dir(toy_logs, tmp_path_factory) -> Path:
+    """Two panels of Fig. 8 made of real (toy-maze) logs; the others missing."""
+    root = tmp_path_factory.mktemp("fig8")
+    for panel in (FIG8[0].folder, FIG8[2].folder):
+        (root / panel).mkdir()
+        for path in toy_logs.paths:
+            shutil.copy(path, root / panel)
+    return root
+
+
+def test_load_panels_names_the_missing_ones(panel_dir, toy_logs):
+    panels = rp.load_panels(panel_dir, [p.folder for p in FIG8])
+    assert list(panels.runs) == [FIG8[0].folder, FIG8[2].folder]
+    assert panels.missing == [p.folder for p in FIG8 if p.folder not in panels.runs]
+    assert len(panels.runs[FIG8[0].folder]) == len(toy_logs.paths)
+    table = rp.claims_table(panels.runs, [rp.Claim("C2", (FIG8[0].folder, FIG8[1].folder), "dcob", "grid3")],
+                            n_boot=500)
+    assert table["verdict"].tolist()[1] == rp.UNTESTED and table["verdict"].tolist()[0] != rp.UNTESTED
+
+
+def test_reproduction_notebook_on_some_panels(panel_dir):
+    notebook = notebook_runner._execute("reproduction.ipynb", {"DCOB_FIG8_DIR": str(panel_dir)})
+    text = notebook_runner._outputs(notebook)
+    assert "image/png" in text and "2 of 8 panels have runs" in text and "missing (not run yet)" in text
+    assert "C1 (learns fastest)" in text and "C2" in text
+
+
+def test_reproduction_notebook_on_the_committed_data():
+    committed = [p.folder for p in FIG8 if any((NOTEBOOK_DATA / p.folder).glob("*.msgpack"))]
+    text = notebook_runner._outputs(notebook_runner._execute("reproduction.ipynb", {}))
+    assert f"{len(committed)} of 8 panels have runs" in text
