@@ -125,6 +125,25 @@ def _curves(args: argparse.Namespace) -> int:
     return 0
 
 
+def _compact(args: argparse.Namespace) -> int:
+    from offline.compact import compact_logs
+    from offline.logs import find_logs
+
+    try:
+        results = compact_logs([path for path, _ in find_logs(args.logs)], args.out)
+    except OSError as exc:
+        where = exc.filename if exc.filename is not None else args.out
+        raise ValueError(f"{where}: {exc.strerror or exc}; check the path and its permissions") from exc
+    for r in results:
+        dropped = ", ".join(f"{n} {kind}" for kind, n in sorted(r.dropped.items())) or "nothing"
+        cut = f" (the source is cut off: {r.problem})" if r.problem else ""
+        print(f"{r.target}: {r.kept} records kept, dropped {dropped}; {r.source_bytes / 1e6:.2f} MB -> "
+              f"{r.target_bytes / 1e6:.3f} MB{cut}")
+    total = sum(r.target_bytes for r in results)
+    print(f"{len(results)} logs compacted into {args.out} ({total / 1e6:.3f} MB in all)")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="offline",
@@ -136,7 +155,8 @@ def build_parser() -> argparse.ArgumentParser:
                "--n 300 --state-dim 21 --state-indices 5,6,7,8,9 -o 5dof-sprdmp.msgpack\n"
                "  offline alloc em --humanoid 5dof-dyn --samples 50000 --units 200 -o 5dof-dyn.msgpack\n"
                "  offline info bf.msgpack --json\n"
-               "  offline curves logs/ --out report/",
+               "  offline curves logs/ --out report/\n"
+               "  offline compact logs/5dof-grid-crawl-*.msgpack --out notebooks/data/fig8/5dof-grid-crawl/",
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
@@ -221,6 +241,18 @@ def build_parser() -> argparse.ArgumentParser:
     curves.add_argument("--reference", metavar="METHOD",
                         help="compare every method with this one (default: the best method of each condition)")
     curves.set_defaults(func=_curves)
+    compact = sub.add_parser(
+        "compact", help="copy run logs with only their header and episode records (small enough for git)",
+        description="Write each run log (files, or directories searched recursively for *.msgpack) into --out under "
+                    "its own file name, in the same log format, keeping the header and the episode, resume and fault "
+                    "records and dropping action records and checkpoints; a last 'compacted' record names the "
+                    "source and its SHA-256. `offline curves`, offline.logs.load_runs and the notebooks read the "
+                    "result as they read the source (the action table is empty). A compact log has no checkpoint: "
+                    "it cannot be resumed or evaluated. An existing file in --out is replaced, never an input.")
+    compact.add_argument("logs", nargs="+", type=Path, metavar="LOG_OR_DIR", help="run logs or directories of them")
+    compact.add_argument("--out", type=Path, required=True, metavar="DIR",
+                         help="output directory (created); must not be an input's own folder")
+    compact.set_defaults(func=_compact)
     return parser
 
 

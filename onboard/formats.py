@@ -25,6 +25,7 @@ Run logs (``LogWriter`` / ``read_log``)
 """
 from __future__ import annotations
 
+import hashlib
 import os
 import secrets
 from collections.abc import Iterable
@@ -37,7 +38,7 @@ import numpy as np
 
 __all__ = [
     "FormatError", "NDARRAY_EXT", "pack", "unpack", "write_document", "read_document",
-    "LOG_FORMAT", "LOG_VERSION", "LogWriter", "LogContents", "read_log",
+    "LOG_FORMAT", "LOG_VERSION", "LogWriter", "LogContents", "read_log", "file_digest",
 ]
 
 NDARRAY_EXT = 1  # msgpack ext type code for numpy arrays; part of the on-disk format
@@ -112,6 +113,15 @@ def _read_bytes(path: Path, what: str) -> bytes:
         raise FormatError(f"{path}: file is empty (0 bytes), probably an interrupted write; "
                           f"delete it and regenerate the {what}")
     return data
+
+
+def file_digest(path: str | os.PathLike) -> str:
+    """The SHA-256 of a file's bytes (hex): what a log derived from another names it by."""
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
 
 
 # --------------------------------------------------------------------------------- documents
