@@ -159,10 +159,9 @@ class Agent:
         return self._decision(index, state)
 
     def _decision(self, index: int, state: np.ndarray) -> Decision:
-        _, u, d_n_x = self.core.chosen()
-        motion = self.space.motion(u, state, d_n_x)
-        self._action_seconds = motion.n_periods * self.config.actions.control_period
-        return Decision(index, u, motion)
+        decision = _chosen_decision(self.core, self.space, index, state)
+        self._action_seconds = decision.motion.n_periods * self.config.actions.control_period
+        return decision
 
     def _gamma(self, seconds: float | None) -> float:
         if self._per_action_gamma:
@@ -253,6 +252,67 @@ class Agent:
     def load(cls, path: str | Path) -> "Agent":
         _, payload = formats.read_document(path, AGENT_FORMAT, (AGENT_VERSION,))
         return cls.from_state_dict(payload, source=str(path))
+
+
+class GreedyPolicy:
+    """A learner's greedy policy, for evaluation: the episode API of :class:`Agent`, deciding
+    argmax_a Q(x, a) (τ = 0, eq. 6 for wires) and never learning.
+
+    Ties go to the lowest action index (the selection's uniform draw is fixed at 0), so an
+    episode in a deterministic world repeats exactly. θ, the wires, the traces, the RNG and the
+    schedules of ``learner`` are left as they are; ``episode`` counts the evaluation episodes
+    and ``alpha``/``tau`` are 0, as the log records them.
+    """
+
+    alpha = 0.0
+    tau = 0.0
+
+    def __init__(self, learner: Agent) -> None:
+        self.learner = learner
+        self.config, self.bfset, self.space, self.core = learner.config, learner.bfset, learner.space, learner.core
+        self.episode = 0
+        self.in_episode = False
+
+    def begin_episode(self, x: Sequence[float]) -> Decision:
+        state = self.learner._check_state(x)
+        if self.in_episode:
+            raise AgentInputError("begin_episode: the previous episode was not ended; call end_episode first")
+        self.in_episode = True
+        return self._decide(state)
+
+    def step(self, reward: float, x: Sequence[float], seconds: float | None = None) -> Decision:
+        state = self._check_step("step", reward, x, seconds)
+        return self._decide(state)
+
+    def end_episode(self, reward: float, x: Sequence[float], terminal: bool, seconds: float | None = None) -> None:
+        self._check_step("end_episode", reward, x, seconds)
+        self.in_episode = False
+        self.episode += 1
+
+    def abort_episode(self) -> None:
+        self.in_episode = False
+
+    def state_dict(self) -> dict[str, Any]:
+        """The learner's state, unchanged by the evaluation."""
+        return self.learner.state_dict()
+
+    def _check_step(self, what: str, reward: float, x: Sequence[float], seconds: float | None) -> np.ndarray:
+        state = self.learner._check_state(x)
+        self.learner._check_reward(reward)
+        self.learner._check_seconds(seconds)
+        if not self.in_episode:
+            raise AgentInputError(f"{what}: no episode is running; call begin_episode first")
+        return state
+
+    def _decide(self, state: np.ndarray) -> Decision:
+        index = self.core.decide(state, 0.0, 0.0)  # observes with θ and selects; learning happens only in step/learn
+        self.core.advance()
+        return _chosen_decision(self.core, self.space, index, state)
+
+
+def _chosen_decision(core, space: ActionSpace, index: int, state: np.ndarray) -> Decision:
+    _, u, d_n_x = core.chosen()
+    return Decision(index, u, space.motion(u, state, d_n_x))
 
 
 # PCG64's state holds 128-bit integers, which msgpack cannot store.

@@ -17,11 +17,7 @@ def _demo_toy(args: argparse.Namespace) -> int:
 
 
 def _run(args: argparse.Namespace) -> int:
-    from onboard.robot.description import DescriptionError
-    from onboard.robot.protocol import PortError
-    from onboard.robot.robot import MissingDevices
-    from onboard.runtime.run import RunConfig, RunError, run
-    from onboard.runtime.virtual import SimulatorMissing
+    from onboard.runtime.run import RunConfig, run
 
     config = RunConfig(robot=args.robot, port=args.port, link=args.link, baud=args.baud, method=args.method, bf=args.bf,
                        episodes=args.episodes, max_episode_seconds=args.max_episode_seconds, seed=args.seed,
@@ -29,17 +25,55 @@ def _run(args: argparse.Namespace) -> int:
                        max_temperature=args.max_temperature, max_overloads_in_row=args.max_overloads,
                        state_source=args.state,
                        wall_distance=args.wall_distance)
+    return _on_the_robot("onboard run", lambda: run(config),
+                         "the log keeps every complete episode (--resume LOG continues)")
+
+
+def _eval(args: argparse.Namespace) -> int:
+    import json
+
+    from onboard.learnt import summary_lines
+    from onboard.runtime.evaluate import EvalConfig, evaluate
+
+    config = EvalConfig(log=args.log, episode=args.episode, episodes=args.episodes, port=args.port, link=args.link,
+                        baud=args.baud, clock=args.clock, auto_start=args.auto_start, log_dir=str(args.log_dir),
+                        max_episode_seconds=args.max_episode_seconds)
+    outcomes = []
+
+    def evaluation() -> int:
+        outcomes.append(evaluate(config))
+        return outcomes[0].exit_code
+
+    code = _on_the_robot("onboard eval", evaluation, "the evaluation log keeps every complete episode")
+    if outcomes:
+        outcome = outcomes[0]
+        if args.json:
+            print(json.dumps({"log": str(outcome.log), "source": args.log, "exit_code": code, **outcome.summary}))
+        else:
+            print("\n".join(summary_lines(outcome.summary, goal="the wall")))
+    return code
+
+
+def _on_the_robot(command: str, call, interrupted: str) -> int:
+    """Run ``call`` (which reaches the robot) and turn each way out into its exit status and one line."""
+    from onboard.formats import FormatError
+    from onboard.learnt import LearntError
+    from onboard.robot.description import DescriptionError
+    from onboard.robot.protocol import PortError
+    from onboard.robot.robot import MissingDevices
+    from onboard.runtime.run import RunError
+    from onboard.runtime.virtual import SimulatorMissing
+
     try:
-        return run(config)
+        return call()
     except KeyboardInterrupt:
-        print("\nonboard run: interrupted; torque is off, the log keeps every complete episode (--resume LOG "
-              "continues)", file=sys.stderr)
+        print(f"\n{command}: interrupted; torque is off, {interrupted}", file=sys.stderr)
         return 130
     except (MissingDevices, PortError) as exc:  # the robot is not reachable (PortError: opening the port)
-        print(f"onboard run: {exc}", file=sys.stderr)
+        print(f"{command}: {exc}", file=sys.stderr)
         return 3
-    except (RunError, SimulatorMissing, DescriptionError, OSError, ValueError) as exc:
-        print(f"onboard run: {exc}", file=sys.stderr)
+    except (RunError, LearntError, FormatError, SimulatorMissing, DescriptionError, OSError, ValueError) as exc:
+        print(f"{command}: {exc}", file=sys.stderr)
         return 2
 
 
@@ -58,6 +92,7 @@ def build_parser() -> argparse.ArgumentParser:
         formatter_class=argparse.RawDescriptionHelpFormatter,
         epilog="examples:\n"
                "  onboard run --auto-start --episodes 3\n"
+               "  onboard eval logs/king-spider-dcob-seed0-....msgpack --auto-start\n"
                "  onboard demo-toy --method dcob --episodes 300 --seed 0\n"
                "  onboard bench --json\n"
                "  onboard bench --robot --port /dev/ttyUSB0",
@@ -136,6 +171,43 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--state", choices=("measured", "commanded"), default="measured",
                      help="state x from the measured joint angles (default) or from the last commanded ones")
     run.set_defaults(func=_run)
+
+    evaluation = sub.add_parser(
+        "eval",
+        help="run a learnt motion again, greedily and without learning, on the robot or the virtual one",
+        description="Load the learner of a run log's last checkpoint (or --episode N's) and run --episodes greedy "
+                    "episodes: the action of highest Q at every decision (tau = 0; ties to the lowest action index), "
+                    "no update, theta and traces untouched. The robot is reached exactly as `onboard run` reaches it "
+                    "(without --port the virtual robot), with the same keys, safety checks and torque-off paths, "
+                    "under the source run's episode settings (time limit, return floor, fall penalty, wall "
+                    "distance). Writes a new log (<robot>-<method>-seed<seed>-eval-<UTC time>.msgpack) whose "
+                    "header's 'evaluation' names the source log, its SHA-256 and the checkpoint's episode; prints "
+                    "each episode's return, end reason and time to the wall, and the mean ± SD of the returns.",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        epilog="examples:\n"
+               "  onboard eval logs/king-spider-dcob-seed0-....msgpack --auto-start            # the virtual robot\n"
+               "  onboard eval logs/king-spider-dcob-seed0-....msgpack --episode 40 --episodes 10 --auto-start --json\n"
+               "  onboard eval logs/king-spider-dcob-seed0-....msgpack --port /dev/ttyUSB0",
+    )
+    evaluation.add_argument("log", help="a log of `onboard run` with at least one checkpoint")
+    evaluation.add_argument("--episode", type=int, metavar="N",
+                            help="the checkpoint after N learnt episodes (default: the log's last)")
+    evaluation.add_argument("--episodes", type=int, default=5, metavar="K", help="greedy episodes to run (default: 5)")
+    evaluation.add_argument("--port", help="serial port of the robot, as for `onboard run` (default: start the "
+                                           "virtual robot of the log)")
+    evaluation.add_argument("--link", choices=("direct", "cm5"), default="direct",
+                            help="the link to the robot, as for `onboard run` (default: direct)")
+    evaluation.add_argument("--baud", type=int, help="port speed in bps (default: the link's)")
+    evaluation.add_argument("--clock", choices=("lockstep", "realtime"), default="lockstep",
+                            help="the virtual robot's clock (default: lockstep); ignored with --port")
+    evaluation.add_argument("--auto-start", action="store_true", help="start every episode without the start key")
+    evaluation.add_argument("--max-episode-seconds", type=float,
+                            help="episode time limit (default: the source run's)")
+    evaluation.add_argument("--log-dir", type=Path, default=DEFAULT_LOG_DIR,
+                            help="where the evaluation log goes (default: logs/)")
+    evaluation.add_argument("--json", action="store_true",
+                            help="print one JSON object (log, source, episodes, mean_return, sd_return, ...) on stdout")
+    evaluation.set_defaults(func=_eval)
 
     bench = sub.add_parser(
         "bench",

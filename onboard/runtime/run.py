@@ -146,7 +146,7 @@ class Runner:
             return EXIT_OK
         except RunFault as exc:
             self.say(f"stopped: {exc}")
-            self.say(f"torque is off; fix the cause, then continue with `onboard run --resume {self.log.path}`")
+            self.say(f"torque is off; fix the cause, then {self.next_step()}")
             return EXIT_FAULT
         except (CommError, PortError, ServoError) as exc:  # outside an episode (set-up, initial pose)
             self.fault(exc)
@@ -179,7 +179,11 @@ class Runner:
         self.say(f"fault: {exc}")
         self.log.write("fault", episode=self.agent.episode, error=type(exc).__name__, message=str(exc))
         self.checkpoint()
-        self.say(f"torque is off; fix the cause, then continue with `onboard run --resume {self.log.path}`")
+        self.say(f"torque is off; fix the cause, then {self.next_step()}")
+
+    def next_step(self) -> str:
+        """What to do once the cause of a fault is fixed."""
+        return f"continue with `onboard run --resume {self.log.path}`"
 
     def checkpoint(self) -> None:
         self.log.write("checkpoint", episode=self.agent.episode, agent=self.agent.state_dict())
@@ -383,18 +387,7 @@ def run(cfg: RunConfig, out: TextIO = sys.stderr) -> int:
     SIGTERM is turned into KeyboardInterrupt, so a stopped run takes the same way out as
     Ctrl-C: torque off, log closed; only the episode in progress is lost.
     """
-    if cfg.state_source not in ("measured", "commanded"):
-        raise RunError(f"state source {cfg.state_source!r}: use measured or commanded")
-    if not 0 < cfg.wall_distance < 10:
-        raise RunError(f"wall distance {cfg.wall_distance} m: the virtual robot starts 0–10 m from the wall")
-    if cfg.link not in LINK_BAUDS:
-        raise RunError(f"link {cfg.link!r}: use {' or '.join(LINK_BAUDS)}")
-    cfg = dataclasses.replace(cfg, baud=cfg.baud or LINK_BAUDS[cfg.link])  # the log records the speed used
-    signal.signal(signal.SIGTERM, _interrupt)
-    robot_name = "king-spider" if cfg.robot == "sim" else cfg.robot
-    description = load_description(robot_name)
-    if not cfg.auto_start and not sys.stdin.isatty():
-        raise RunError("standard input is not a terminal, so the start key cannot be read: pass --auto-start")
+    cfg, description = prepare(cfg)
     if cfg.resume:
         agent = Agent.from_state_dict(_last_checkpoint(Path(cfg.resume)), source=cfg.resume)
         if agent.in_episode:
@@ -407,9 +400,34 @@ def run(cfg: RunConfig, out: TextIO = sys.stderr) -> int:
                            task="crawl", robot=description.name, robot_source=description.source,
                            run_config=dataclasses.asdict(cfg), episodes=cfg.episodes)
     print(f"log: {log.path}", file=out, flush=True)
+    return drive(cfg, description, agent, log, out)
+
+
+def prepare(cfg: RunConfig) -> tuple[RunConfig, RobotDescription]:
+    """Check the options, turn SIGTERM into KeyboardInterrupt and load the robot's description;
+    returns the config as the log records it (the link's speed filled in)."""
+    if cfg.state_source not in ("measured", "commanded"):
+        raise RunError(f"state source {cfg.state_source!r}: use measured or commanded")
+    if not 0 < cfg.wall_distance < 10:
+        raise RunError(f"wall distance {cfg.wall_distance} m: the virtual robot starts 0–10 m from the wall")
+    if cfg.link not in LINK_BAUDS:
+        raise RunError(f"link {cfg.link!r}: use {' or '.join(LINK_BAUDS)}")
+    cfg = dataclasses.replace(cfg, baud=cfg.baud or LINK_BAUDS[cfg.link])  # the log records the speed used
+    signal.signal(signal.SIGTERM, _interrupt)
+    robot_name = "king-spider" if cfg.robot == "sim" else cfg.robot
+    description = load_description(robot_name)
+    if not cfg.auto_start and not sys.stdin.isatty():
+        raise RunError("standard input is not a terminal, so the start key cannot be read: pass --auto-start")
+    return cfg, description
+
+
+def drive(cfg: RunConfig, description: RobotDescription, agent, log: formats.LogWriter, out: TextIO,
+          runner: type[Runner] = Runner) -> int:
+    """Reach the robot at ``cfg.port``, or start the virtual one, and run ``runner`` there with
+    the operator keys; the log is closed on the way out."""
     with log, OperatorKeys(out=out) as keys:
         if cfg.port is not None:
-            return _run_on(cfg.port, cfg, description, agent, log, keys, out)
+            return _run_on(cfg.port, cfg, description, agent, log, keys, out, runner=runner)
         from onboard.runtime.virtual import VirtualOperator, VirtualRobotProcess
 
         virtual = VirtualRobotProcess(description.name, clock=cfg.clock, control_period=description.control_period,
@@ -423,7 +441,7 @@ def run(cfg: RunConfig, out: TextIO = sys.stderr) -> int:
                 description = dataclasses.replace(description, ir_calibration=IRCalibration(
                     c["model"], float(c["a"]), float(c["b"]), c["unit"]))
             operator = VirtualOperator(virtual, presses_fell=description.operator_reports_falls)
-            return _run_on(port, cfg, description, agent, log, keys, out, operator)
+            return _run_on(port, cfg, description, agent, log, keys, out, operator, runner)
 
 
 def _latency_ms(cfg: RunConfig) -> float:
@@ -440,11 +458,11 @@ def _latency_ms(cfg: RunConfig) -> float:
 
 
 def _run_on(port: str, cfg: RunConfig, description: RobotDescription, agent: Agent, log: formats.LogWriter,
-            keys: OperatorKeys, out: TextIO, operator=None) -> int:
+            keys: OperatorKeys, out: TextIO, operator=None, runner: type[Runner] = Runner) -> int:
     if cfg.link == "cm5":
         print(f"link: CM-5/CM-510 on {port} at {cfg.baud} baud; entering pass-through, which needs the controller "
               f"in manage mode ({cm5.MANAGE_MODE_STEPS}); only a power cycle leaves pass-through", file=out, flush=True)
     with DynamixelBus(port, cfg.baud, latency_ms=_latency_ms(cfg), link=cfg.link,
                       probe_ids=(description.servo_ids[0], description.ir_sensor_id)) as bus:
-        return Runner(cfg, description, Robot(bus, description), agent, log, keys, out, operator).run()
+        return runner(cfg, description, Robot(bus, description), agent, log, keys, out, operator).run()
 
