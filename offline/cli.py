@@ -120,6 +120,9 @@ def _curves(args: argparse.Namespace) -> int:
             for message in dict.fromkeys(str(w.message) for w in caught):
                 print(f"offline: warning: {message}", file=sys.stderr)
     print(f"{len(runs)} runs from {len(runs.conditions)} condition(s); wrote:")
+    for row in runs.evaluations.itertuples():
+        print(f"left out the evaluation log {row.path} (greedy episodes of {row.source} after {row.checkpoint_episode} "
+              f"episodes: return {row.mean_ret:.3f} ± {row.sd_ret:.3f} over {row.episodes})", file=sys.stderr)
     for path in paths:
         print(path)
     return 0
@@ -231,7 +234,8 @@ def build_parser() -> argparse.ArgumentParser:
                     "(first-order low-pass per run, then mean ± 1 SD, Fig. 13), final_performance.png (mean ± SD "
                     "of each run's last-N-episode mean, Fig. 14), summary.csv and summary.md (with a bootstrap "
                     "95% interval of each method's difference to the best). Logs cut off mid-record are used up "
-                    "to their last complete record and reported.")
+                    "to their last complete record and reported. Evaluation logs (onboard eval, sim eval: no learning) are "
+                    "left out of the curves and listed, with their mean return, on standard error.")
     curves.add_argument("logs", nargs="+", type=Path, metavar="LOG_OR_DIR", help="run logs or directories of them")
     curves.add_argument("--out", type=Path, required=True, metavar="DIR", help="output directory (created)")
     curves.add_argument("--time-constant", type=float, default=10.0, metavar="EPISODES",

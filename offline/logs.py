@@ -19,6 +19,14 @@ What identifies a run
                    ``header["task"]`` (e.g. ``"toy-maze"``), else ``"unlabelled"``.
     ``seed``       ``header["seed"]`` (else the agent config's seed, else missing).
 
+Evaluation logs
+    A log whose header has ``evaluation`` (``onboard eval``, ``sim eval``: greedy episodes of
+    a learnt policy, no learning) is no learning curve. By default it is left out of the
+    tables and listed in ``Runs.evaluations`` instead (one row per log: the source run, the
+    checkpoint's episode, the mean and SD of its returns), so the curves, the final performance
+    and every figure are of learning runs only. ``evaluations=True`` loads such logs into the
+    tables as well, marked by ``runs["evaluation"]``.
+
 Tolerance
     A log cut off mid-record (crash, power loss, a run still being written) is loaded up to
     its last complete record; the problem text from :func:`onboard.formats.read_log` is kept
@@ -51,14 +59,16 @@ import pandas as pd
 from onboard.formats import LOG_FORMAT, FormatError, read_log
 
 __all__ = ["LogWarning", "LogProblem", "Runs", "load_runs", "find_logs", "expand_column",
-           "EPISODE_COLUMNS", "ACTION_COLUMNS", "RUN_COLUMNS", "UNLABELLED"]
+           "EPISODE_COLUMNS", "ACTION_COLUMNS", "RUN_COLUMNS", "EVALUATION_COLUMNS", "UNLABELLED"]
 
 UNLABELLED = "unlabelled"
 EPISODE_COLUMNS = ("run", "method", "condition", "seed", "episode", "ret", "steps", "duration", "end_reason",
                    "alpha", "tau")
 ACTION_COLUMNS = ("run", "method", "condition", "seed", "episode", "t", "action", "R", "duration", "x", "u")
 RUN_COLUMNS = ("run", "path", "method", "condition", "seed", "task", "episodes", "actions", "complete", "resumes",
-               "problem")
+               "problem", "evaluation")
+EVALUATION_COLUMNS = ("run", "path", "method", "condition", "seed", "source", "source_sha256", "checkpoint_episode",
+                      "episodes", "mean_ret", "sd_ret")
 
 
 class LogWarning(UserWarning):
@@ -97,7 +107,9 @@ class Runs:
     ``runs`` (columns :data:`RUN_COLUMNS`)
         one row per log: its path, labels, the header's ``task``, the number of episode and
         action records kept, whether the file was read to its end, the number of resumes,
-        and the problem text (``None`` when complete).
+        the problem text (``None`` when complete), and whether it is an evaluation log.
+    ``evaluations`` (columns :data:`EVALUATION_COLUMNS`): the evaluation logs left out of the
+        tables (see the module docstring); empty with ``evaluations=True``.
     ``headers``: run id -> the header record as stored (full agent config, BF set, ...).
     ``problems``: a :class:`LogProblem` per log that was cut off or ends in garbage.
     ``skipped``: ``(path, reason)`` for files inside directories that are not run logs.
@@ -109,6 +121,7 @@ class Runs:
     headers: dict[str, dict] = field(default_factory=dict)
     problems: list[LogProblem] = field(default_factory=list)
     skipped: list[tuple[Path, str]] = field(default_factory=list)
+    evaluations: pd.DataFrame = field(default_factory=lambda: pd.DataFrame(columns=list(EVALUATION_COLUMNS)))
 
     def __len__(self) -> int:
         return len(self.runs)
@@ -270,16 +283,18 @@ def _label_columns(frame: pd.DataFrame) -> pd.DataFrame:
 
 # -------------------------------------------------------------------------------------- load
 
-def load_runs(paths_or_dirs: str | os.PathLike | Iterable[str | os.PathLike], *, actions: bool = True) -> Runs:
+def load_runs(paths_or_dirs: str | os.PathLike | Iterable[str | os.PathLike], *, actions: bool = True,
+              evaluations: bool = False) -> Runs:
     """Read run logs (files, and directories searched recursively for ``*.msgpack``) into :class:`Runs`.
 
     ``actions=False`` leaves ``Runs.actions`` empty (faster and smaller for long robot runs
-    when only the learning curves are needed). See the module docstring for how runs are
+    when only the learning curves are needed). ``evaluations=True`` loads evaluation logs into
+    the tables too (by default they are only listed in ``Runs.evaluations``). See the module docstring for how runs are
     labelled, what is tolerated and what raises. Warnings (:class:`LogWarning`): a log cut
     off mid-way, a skipped non-log file, a run id seen twice, and unlabelled runs of
     different methods or configurations (they would all be grouped as ``"unlabelled"``).
     """
-    run_rows, episode_rows, action_rows = [], [], []
+    run_rows, episode_rows, action_rows, evaluation_rows = [], [], [], []
     headers: dict[str, dict] = {}
     problems: list[LogProblem] = []
     skipped: list[tuple[Path, str]] = []
@@ -298,6 +313,9 @@ def load_runs(paths_or_dirs: str | os.PathLike | Iterable[str | os.PathLike], *,
             warnings.warn(f"{path}: skipped, {reason}", LogWarning, stacklevel=2)
             continue
         header = contents.header
+        if isinstance(header.get("evaluation"), dict) and not evaluations:
+            evaluation_rows.append(_evaluation_row(path, header, contents.records))
+            continue
         run = path.stem
         if run in headers:
             serial = 2
@@ -319,7 +337,12 @@ def load_runs(paths_or_dirs: str | os.PathLike | Iterable[str | os.PathLike], *,
             warnings.warn(str(problem), LogWarning, stacklevel=2)
         run_rows.append({**labels, "path": str(path), "task": header.get("task"), "episodes": len(episodes),
                          "actions": len(acts), "complete": contents.complete, "resumes": resumes,
-                         "problem": contents.problem, "_fingerprint": _fingerprint(header)})
+                         "problem": contents.problem, "evaluation": isinstance(header.get("evaluation"), dict),
+                         "_fingerprint": _fingerprint(header)})
+    if not run_rows and evaluation_rows:
+        raise FormatError(f"only evaluation logs (onboard eval / sim eval) among the given paths "
+                          f"({', '.join(r['path'] for r in evaluation_rows)}); learning curves need the logs of learning "
+                          "runs (load_runs(..., evaluations=True) reads these)")
     if not run_rows:
         where = ", ".join(str(p) for p, _ in skipped)
         raise FormatError(f"no run logs among the given paths (skipped {where}); pass run logs or directories "
@@ -340,7 +363,18 @@ def load_runs(paths_or_dirs: str | os.PathLike | Iterable[str | os.PathLike], *,
     episodes = episodes.sort_values(order + ["episode"], kind="stable", na_position="last").reset_index(drop=True)
     acts = _label_columns(_action_frame(action_rows))
     acts = acts.sort_values(order + ["episode"], kind="stable", na_position="last").reset_index(drop=True)
-    return Runs(runs=runs, episodes=episodes, actions=acts, headers=headers, problems=problems, skipped=skipped)
+    evaluated = pd.DataFrame(evaluation_rows, columns=list(EVALUATION_COLUMNS))
+    return Runs(runs=runs, episodes=episodes, actions=acts, headers=headers, problems=problems, skipped=skipped,
+                evaluations=evaluated.sort_values(["condition", "method", "run"], kind="stable").reset_index(drop=True))
+
+
+def _evaluation_row(path: Path, header: dict, records: list[dict]) -> dict:
+    returns = pd.Series([r.get("ret") for r in records if r.get("type") == "episode"], dtype="float64")
+    evaluation = header["evaluation"]
+    return {"run": path.stem, "path": str(path), "method": _method(header), "condition": _condition(header),
+            "seed": _seed(header), "source": evaluation.get("source"), "source_sha256": evaluation.get("source_sha256"),
+            "checkpoint_episode": evaluation.get("episode"), "episodes": len(returns), "mean_ret": returns.mean(),
+            "sd_ret": returns.std()}
 
 
 def expand_column(actions: pd.DataFrame, column: str = "x", names: Iterable[str] | None = None) -> pd.DataFrame:
