@@ -10,7 +10,6 @@ run`` and ``sim run`` write; ``episode`` is the number of episodes the learner h
 """
 from __future__ import annotations
 
-import math
 import statistics
 from dataclasses import dataclass
 from pathlib import Path
@@ -96,16 +95,20 @@ def evaluation_header(learnt: Learnt, episodes: int) -> dict[str, Any]:
 
 
 def summarize(records: Sequence[dict], goal_end: str | None = None) -> dict[str, Any]:
-    """Each evaluation episode (return, end reason, seconds; seconds to the goal when it ended by
-    ``goal_end``, e.g. "wall") and the mean ± SD of the returns (SD over episodes, n − 1)."""
-    episodes = [{"index": r["index"], "ret": r["ret"], "end_reason": r["end_reason"], "duration": r["duration"],
-                 "time_to_goal": r["duration"] if goal_end is not None and r["end_reason"] == goal_end else None}
+    """Each evaluation episode (index, return, end reason, seconds) and the mean ± SD of the
+    returns (SD over episodes, n − 1; None below two). With ``goal_end`` (e.g. "wall"), also each episode's
+    seconds to the goal when it ended there (else None), how many did and their mean."""
+    episodes = [{"index": r["index"], "ret": r["ret"], "end_reason": r["end_reason"], "duration": r["duration"]}
                 for r in records if r["type"] == "episode"]
     returns = [e["ret"] for e in episodes]
-    reached = [e["time_to_goal"] for e in episodes if e["time_to_goal"] is not None]
-    return {"episodes": episodes, "mean_return": statistics.fmean(returns) if returns else math.nan,
-            "sd_return": statistics.stdev(returns) if len(returns) > 1 else math.nan,
-            "reached": len(reached), "mean_time_to_goal": statistics.fmean(reached) if reached else None}
+    summary: dict[str, Any] = {"episodes": episodes, "mean_return": statistics.fmean(returns) if returns else None,
+                               "sd_return": statistics.stdev(returns) if len(returns) > 1 else None}  # JSON has no NaN
+    if goal_end is not None:
+        for e in episodes:
+            e["time_to_goal"] = e["duration"] if e["end_reason"] == goal_end else None
+        reached = [e["time_to_goal"] for e in episodes if e["time_to_goal"] is not None]
+        summary.update(goal=goal_end, reached=len(reached), mean_time_to_goal=statistics.fmean(reached) if reached else None)
+    return summary
 
 
 def summary_lines(summary: dict[str, Any], goal: str | None = None) -> list[str]:
@@ -118,7 +121,9 @@ def summary_lines(summary: dict[str, Any], goal: str | None = None) -> list[str]
             line += f"  {'—' if e['time_to_goal'] is None else format(e['time_to_goal'], '.1f') + ' s':>12}"
         lines.append(line)
     n = len(summary["episodes"])
-    lines.append(f"mean return {summary['mean_return']:.3f} ± {summary['sd_return']:.3f} (SD over {n} episodes)")
+    sd = "—" if summary["sd_return"] is None else f"{summary['sd_return']:.3f}"
+    mean = "—" if summary["mean_return"] is None else f"{summary['mean_return']:.3f}"
+    lines.append(f"mean return {mean} ± {sd} (SD over {n} episodes)")
     if goal:
         time = summary["mean_time_to_goal"]
         lines.append(f"reached {goal} in {summary['reached']} of {n}" +

@@ -59,6 +59,12 @@ def _sweep(args: argparse.Namespace) -> int:
     return sweep_command(args)
 
 
+def _eval(args: argparse.Namespace) -> int:
+    from sim.commands import eval_command
+
+    return eval_command(args)
+
+
 def _run_options(parser: argparse.ArgumentParser, defaults: dict[str, str]) -> None:
     """The options of a run that ``sim run`` and ``sim sweep`` share (None: RunConfig's default)."""
     parser.add_argument("--max-episode-seconds", type=float,
@@ -216,6 +222,28 @@ def build_parser() -> argparse.ArgumentParser:
     sweep.set_defaults(func=_sweep)
 
     from sim.humanoid import replay  # argument definitions only: no PyBullet until a command runs
+    evaluation = sub.add_parser(
+        "eval", help="run a humanoid run's learnt motion again, greedily and without learning",
+        description="Load the learner of a `sim run` / `sim sweep` log's last checkpoint (or --episode N's) and run "
+                    "--episodes greedy episodes in the run's own environment (condition, task, episode length, "
+                    "physics step): the action of highest Q at every decision (tau = 0; ties to the lowest action "
+                    "index), no update. Writes <run name>-eval-<UTC time>.msgpack into --log-dir, its header naming "
+                    "the source log, its SHA-256 and the checkpoint's episode, with every action recorded (for `sim "
+                    "replay`); prints each episode's return, end reason and length, and the mean ± SD of the returns. "
+                    "The physics is deterministic: every greedy episode of one checkpoint is the same.",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        epilog="examples:\n  sim eval logs/humanoid-5dof-grid-crawl-dcob-seed0-20260101T000000Z.msgpack\n"
+               "  sim eval logs/humanoid-5dof-grid-crawl-dcob-seed0-20260101T000000Z.msgpack --episode 500 --json")
+    evaluation.add_argument("log", help="a log of `sim run` or `sim sweep` with at least one checkpoint")
+    evaluation.add_argument("--episode", type=int, metavar="N",
+                            help="the checkpoint after N learnt episodes (default: the log's last)")
+    evaluation.add_argument("--episodes", type=int, default=5, metavar="K", help="greedy episodes to run (default: 5)")
+    evaluation.add_argument("--max-episode-seconds", type=float,
+                            help="episode length in simulated seconds (default: the run's)")
+    evaluation.add_argument("--log-dir", default="logs", help="where the evaluation log goes (default: logs/)")
+    evaluation.add_argument("--json", action="store_true",
+                            help="print one JSON object (log, source, episodes, mean_return, sd_return) on stdout")
+    evaluation.set_defaults(func=_eval)
     replay.add_replay_arguments(sub.add_parser("replay", help=replay.REPLAY_HELP))
     replay.add_view_arguments(sub.add_parser("view", help=replay.VIEW_HELP))
     return parser

@@ -79,6 +79,28 @@ def run_command(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+def eval_command(args: argparse.Namespace) -> int:
+    import json
+
+    from onboard.learnt import LearntError, summary_lines
+    from sim.humanoid.evaluate import evaluate
+
+    signal.signal(signal.SIGTERM, _interrupt)
+    try:
+        outcome = evaluate(Path(args.log), args.episode, args.episodes, Path(args.log_dir), args.max_episode_seconds)
+    except (RunError, LearntError, FormatError, ValueError) as exc:
+        return _usage("sim eval", exc)
+    except KeyboardInterrupt:
+        print("sim eval: stopped; the evaluation log keeps every complete episode", file=sys.stderr)
+        return EXIT_STOPPED
+    if args.json:
+        print(json.dumps({"log": str(outcome.log), "source": args.log, **outcome.summary}))
+    else:
+        print(f"{outcome.log}: greedy episodes of {args.log}")
+        print("\n".join(summary_lines(outcome.summary)))
+    return EXIT_OK
+
+
 def _outcome_line(outcome: RunOutcome) -> str:
     done = {"new": "learnt", "resumed": "resumed and learnt", "complete": "already complete:"}[outcome.status]
     return (f"{outcome.path}: {done} {len(outcome.returns)} episodes; mean return of the last 10 episodes "

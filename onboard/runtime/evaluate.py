@@ -82,8 +82,9 @@ def evaluate(cfg: EvalConfig, out: TextIO = sys.stderr) -> EvalOutcome:
     run_cfg = dataclasses.replace(source, **reach, episodes=cfg.episodes, resume=None, latency_ms=None,
                                   max_episode_seconds=cfg.max_episode_seconds or source.max_episode_seconds)
     run_cfg, description = prepare(run_cfg)
-    check_fits(learnt, state_names=description.dof_names, what=f"the {description.name}")
     method = learnt.agent.config.actions.method
+    check_fits(learnt, state_names=description.dof_names, what=f"the {description.name}", method=source.method,
+               bfset_digest=learnt.header.get("bfset_digest"))
     log = open_run_log(Path(cfg.log_dir), f"{description.name}-{method}-seed{run_cfg.seed}-eval", learnt.agent,
                        task="crawl", robot=description.name, robot_source=description.source,
                        run_config=dataclasses.asdict(run_cfg), episodes=cfg.episodes,

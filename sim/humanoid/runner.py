@@ -32,7 +32,7 @@ from importlib import metadata
 from pathlib import Path
 from typing import Callable, Literal
 
-from onboard.agent import Agent
+from onboard.agent import Agent, GreedyPolicy
 from onboard.formats import LogWriter, pack, read_log, unpack
 from onboard.runlog import open_run_log, package_versions
 from sim.experiment import ActionRecords, RunConfig, RunError
@@ -110,7 +110,8 @@ def read_run(path: Path) -> LoggedRun:
 def find_run(config: RunConfig, log_dir: Path) -> LoggedRun | None:
     """The most advanced log of this run (IDENTITY) in ``log_dir``; RunError if it was run otherwise."""
     runs = [read_run(p) for p in sorted(Path(log_dir).glob(f"{config.name}-*.msgpack"))]
-    runs = [r for r in runs if all(getattr(r.config, k) == getattr(config, k) for k in IDENTITY)]
+    runs = [r for r in runs if all(getattr(r.config, k) == getattr(config, k) for k in IDENTITY)
+            and "evaluation" not in r.header]  # `sim eval` logs are named after the run they evaluate
     found = max(runs, key=lambda r: (r.saved, len(r.returns)), default=None)
     if found is not None:
         found.check(**{k: getattr(config, k) for k in RESULT_FIELDS})
@@ -148,6 +149,9 @@ def execute(config: RunConfig, log_dir: Path, resume: str | Path | None = None,
                            "--resume PATH), or pass another --log-dir")
     else:
         logged = read_run(Path(resume))
+        if "evaluation" in logged.header:
+            raise RunError(f"{logged.path} is an evaluation log (`sim eval`), not a learning run; pass the log of the "
+                           "run it evaluated")
         logged.check(**{k: getattr(config, k) for k in RESULT_FIELDS})
     if logged is None:
         return _learn(config, log_dir, None, progress)
@@ -162,7 +166,7 @@ def _learn(config: RunConfig, log_dir: Path, logged: LoggedRun | None, progress:
             agent = _make_agent(config)
             log = open_run_log(Path(log_dir), config.name, agent, condition=config.condition,
                                task=config.task, run=dataclasses.asdict(config), env=env.config.to_dict(),
-                               episodes=config.episodes, packages=_versions())
+                               episodes=config.episodes, packages=logged_versions())
             returns: list[float] = []
         else:
             agent = Agent.from_state_dict(logged.checkpoint, str(logged.path)) if logged.checkpoint else _make_agent(config)
@@ -179,7 +183,7 @@ def _learn(config: RunConfig, log_dir: Path, logged: LoggedRun | None, progress:
                         raise RunError(f"{log.path}: episode {index} returns {ret!r} on resume, the log says "
                                        f"{returns[index]!r}; resume it with the package versions of its header")
                 else:
-                    returns.append(_logged_episode(env, agent, log, records.wanted(index, config.episodes)))
+                    returns.append(logged_episode(env, agent, log, records.wanted(index, config.episodes)))
                 if agent.episode % config.checkpoint_every == 0 or agent.episode == config.episodes:
                     log.write("checkpoint", episode=agent.episode, agent=agent.state_dict())
                     log.sync()
@@ -187,7 +191,8 @@ def _learn(config: RunConfig, log_dir: Path, logged: LoggedRun | None, progress:
     return RunOutcome(str(log.path), config, "new" if logged is None else "resumed", tuple(returns))
 
 
-def _logged_episode(env: HumanoidEnv, agent: Agent, log: LogWriter, with_actions: bool) -> float:
+def logged_episode(env: HumanoidEnv, agent: Agent | GreedyPolicy, log: LogWriter, with_actions: bool) -> float:
+    """Run one episode and log it: its action records if ``with_actions``, then its episode record."""
     index, alpha, tau = agent.episode, agent.alpha, agent.tau
 
     def record(t, x, decision, reward, seconds) -> None:
@@ -223,7 +228,7 @@ def _first_difference(ours: object, theirs: object, where: str = "") -> str | No
     return None if ours == theirs else f"{where or 'value'}: {theirs!r} in the log, {ours!r} here"
 
 
-def _versions() -> dict[str, str]:
+def logged_versions() -> dict[str, str]:
     return {**package_versions(), "pybullet": metadata.version("pybullet")}
 
 
