@@ -19,11 +19,12 @@ def _demo_toy(args: argparse.Namespace) -> int:
 def _run(args: argparse.Namespace) -> int:
     from onboard.runtime.run import RunConfig, run
 
-    config = RunConfig(robot=args.robot, port=args.port, link=args.link, baud=args.baud, method=args.method, bf=args.bf,
+    method = args.method or (None if args.agent else "dcob")  # None: the agent's
+    config = RunConfig(robot=args.robot, port=args.port, link=args.link, baud=args.baud, method=method, bf=args.bf,
                        episodes=args.episodes, max_episode_seconds=args.max_episode_seconds, seed=args.seed,
                        log_dir=str(args.log_dir), auto_start=args.auto_start, resume=args.resume, clock=args.clock,
                        max_temperature=args.max_temperature, max_overloads_in_row=args.max_overloads,
-                       state_source=args.state,
+                       state_source=args.state, agent=args.agent,
                        wall_distance=args.wall_distance)
     return _on_the_robot("onboard run", lambda: run(config),
                          "the log keeps every complete episode (--resume LOG continues)")
@@ -52,6 +53,23 @@ def _eval(args: argparse.Namespace) -> int:
         else:
             print("\n".join(summary_lines(outcome.summary, goal="the wall")))
     return code
+
+
+def _export(args: argparse.Namespace) -> int:
+    from onboard.formats import FormatError
+    from onboard.learnt import LearntError, export, load_learnt
+
+    try:
+        learnt = load_learnt(args.log, args.episode)
+        if args.out.exists() and args.out.samefile(args.log):
+            raise LearntError(f"--out {args.out} is the log itself; pass another file")
+        export(learnt, args.out)
+    except (LearntError, FormatError, OSError) as exc:
+        print(f"onboard export: {exc}", file=sys.stderr)
+        return 2
+    print(f"wrote {args.out}: the {learnt.body or 'unknown body'}'s {learnt.agent.config.actions.method} learner after "
+          f"{learnt.episode} episodes, from {args.log}")
+    return 0
 
 
 def _on_the_robot(command: str, call, interrupted: str) -> int:
@@ -93,6 +111,8 @@ def build_parser() -> argparse.ArgumentParser:
         epilog="examples:\n"
                "  onboard run --auto-start --episodes 3\n"
                "  onboard eval logs/king-spider-dcob-seed0-....msgpack --auto-start\n"
+               "  onboard export logs/king-spider-dcob-seed0-....msgpack --out agent.msgpack\n"
+               "  onboard run --port /dev/ttyUSB0 --agent agent.msgpack --episodes 20\n"
                "  onboard demo-toy --method dcob --episodes 300 --seed 0\n"
                "  onboard bench --json\n"
                "  onboard bench --robot --port /dev/ttyUSB0",
@@ -145,7 +165,7 @@ def build_parser() -> argparse.ArgumentParser:
                           "virtual robot (default: direct)")
     run.add_argument("--baud", type=int,
                      help="port speed in bps (default: 1000000 direct, 57600 with --link cm5)")
-    run.add_argument("--method", choices=METHODS, default="dcob", help="action space (default: dcob)")
+    run.add_argument("--method", choices=METHODS, help="action space (default: dcob; with --agent the agent's)")
     run.add_argument("--bf", help="BF-set file (default: SkyAI's 3^5 grid at {-1.7, 0, 1.7} rad, sigma 0.5)")
     run.add_argument("--episodes", type=int, default=1, help="episodes in the run, resumed ones included (default: 1)")
     run.add_argument("--max-episode-seconds", type=float, default=50.0, help="episode time limit (default: 50)")
@@ -154,6 +174,13 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--auto-start", action="store_true",
                      help="start every episode without the start key (scripted and test runs)")
     run.add_argument("--resume", metavar="LOG", help="continue the run of this log from its last checkpoint")
+    run.add_argument("--agent", metavar="FILE",
+                     help="start a new run (its own log) from a learnt agent: an agent file of `onboard export`, or a "
+                          "run log (its last checkpoint), e.g. carry what the virtual robot learnt to the real one. The "
+                          "learner keeps its state and schedules (alpha, tau); --episodes counts the new episodes, the "
+                          "log numbers them on from the agent's. The header's agent_source names the file, its SHA-256 "
+                          "and episode. Refused for an agent of another robot, or of another method or BF set than "
+                          "--method / --bf when given")
     run.add_argument("--clock", choices=("lockstep", "realtime"), default="lockstep",
                      help="the virtual robot's clock: lockstep runs as fast as the machine allows (default), "
                           "realtime as a real robot; ignored with --port")
@@ -208,6 +235,22 @@ def build_parser() -> argparse.ArgumentParser:
     evaluation.add_argument("--json", action="store_true",
                             help="print one JSON object (log, source, episodes, mean_return, sd_return, ...) on stdout")
     evaluation.set_defaults(func=_eval)
+
+    export = sub.add_parser(
+        "export", help="write the learner of a run log's checkpoint to an agent file (for --agent)",
+        description="Write the learner of a run log's last checkpoint (or --episode N's) as an agent file "
+                    "(a 'dcob-agent' msgpack document: Agent.save, plus where it came from: the log, its SHA-256, "
+                    "the episode and the robot or humanoid condition). `onboard run --agent` and `sim run --agent` "
+                    "start a new run from it; Agent.load reads it in Python.",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        epilog="examples:\n  onboard export logs/king-spider-dcob-seed0-....msgpack --out agent.msgpack\n"
+               "  onboard export logs/humanoid-5dof-grid-crawl-dcob-seed0-....msgpack --episode 500 --out h.msgpack",
+    )
+    export.add_argument("log", type=Path, help="a run log with at least one checkpoint (onboard run, sim run, demo-toy)")
+    export.add_argument("--episode", type=int, metavar="N",
+                        help="the checkpoint after N learnt episodes (default: the log's last)")
+    export.add_argument("--out", type=Path, required=True, help="the agent file to write (replaced if it exists)")
+    export.set_defaults(func=_export)
 
     bench = sub.add_parser(
         "bench",

@@ -3,10 +3,13 @@ evaluation episodes amount to (``onboard eval``, ``sim eval``, ``onboard export`
 
     learnt = load_learnt(Path("logs/king-spider-dcob-seed0-....msgpack"), episode=40)
     learnt.agent            # the learner as checkpointed after 40 episodes
-    learnt.provenance()     # {"source", "source_sha256", "episode"}: what a derived log's header names
+    learnt.provenance()     # {"source", "source_sha256", "episode", "body"}: what a derived log's header names
 
 Checkpoints are the ``checkpoint`` records {episode, agent: Agent.state_dict()} that ``onboard
 run`` and ``sim run`` write; ``episode`` is the number of episodes the learner had finished.
+An agent file (:func:`export`) is an ``Agent.save`` document whose payload also holds
+``exported_from``: the provenance of the checkpoint it was taken from, so a run started from
+it still knows the robot (or humanoid condition) the agent learnt on.
 """
 from __future__ import annotations
 
@@ -16,7 +19,7 @@ from pathlib import Path
 from typing import Any, Sequence
 
 from onboard import formats
-from onboard.agent import Agent
+from onboard.agent import AGENT_FORMAT, AGENT_VERSION, Agent
 
 
 class LearntError(ValueError):
@@ -30,9 +33,20 @@ class Learnt:
     source_sha256: str
     episode: int  # the episodes the learner had finished
     header: dict | None  # the source log's header; None for an agent file
+    body: str | None  # what it learnt on: the robot, the humanoid condition or the task; None: unknown
+    exported_from: dict | None = None  # an agent file's own provenance
 
     def provenance(self) -> dict[str, Any]:
-        return {"source": str(self.source), "source_sha256": self.source_sha256, "episode": self.episode}
+        extra = {"exported_from": self.exported_from} if self.exported_from else {}
+        return {"source": str(self.source), "source_sha256": self.source_sha256, "episode": self.episode,
+                "body": self.body, **extra}
+
+
+def _body(header: dict) -> str | None:
+    for key in ("robot", "condition", "task"):
+        if header.get(key):
+            return str(header[key])
+    return None
 
 
 def checkpoints(contents: formats.LogContents) -> list[dict]:
@@ -47,8 +61,11 @@ def load_learnt(path: Path, episode: int | None = None) -> Learnt:
     except formats.FormatError:
         if episode is not None:
             raise LearntError(f"{path}: --episode picks a checkpoint of a run log, and this is no run log") from None
-        agent = Agent.load(path)  # its FormatError names the file: missing, not an agent file, ...
-        return Learnt(agent, path, formats.file_digest(path), agent.episode, None)
+        _, payload = formats.read_document(path, AGENT_FORMAT, (AGENT_VERSION,))  # FormatError names the file
+        agent = Agent.from_state_dict(payload, source=str(path))
+        origin = payload.get("exported_from")
+        body = origin.get("body") if isinstance(origin, dict) else None
+        return Learnt(agent, path, formats.file_digest(path), agent.episode, None, body, origin)
     found = checkpoints(contents)
     if not found:
         compact = any(r["type"] == "compacted" for r in contents.records)
@@ -66,14 +83,25 @@ def load_learnt(path: Path, episode: int | None = None) -> Learnt:
     agent = Agent.from_state_dict(record["agent"], source=f"{path} (checkpoint after {record['episode']} episodes)")
     if agent.in_episode:  # checkpointed mid-episode (operator key [c]): the pending action is dropped
         agent.abort_episode()
-    return Learnt(agent, path, formats.file_digest(path), int(record["episode"]), contents.header)
+    return Learnt(agent, path, formats.file_digest(path), int(record["episode"]), contents.header,
+                  _body(contents.header))
 
 
-def check_fits(learnt: Learnt, *, state_names: Sequence[str], what: str, method: str | None = None,
-               bfset_digest: str | None = None) -> None:
-    """LearntError (one line) unless the agent reads the state ``state_names`` of ``what`` (a
-    robot or a humanoid condition) and has ``method`` and the BF set ``bfset_digest`` where given."""
+def export(learnt: Learnt, out: Path) -> None:
+    """Write the learner as an agent file (atomically), with where it came from."""
+    formats.write_document(out, AGENT_FORMAT, AGENT_VERSION,
+                           {**learnt.agent.state_dict(), "exported_from": learnt.provenance()})
+
+
+def check_fits(learnt: Learnt, *, body: str, state_names: Sequence[str], what: str, method: str | None = None,
+                bfset_digest: str | None = None) -> None:
+    """LearntError (one line) unless the agent learnt on ``body`` (when that is known), reads
+    the state ``state_names`` of ``what`` (its words for the body) and has ``method`` and the
+    BF set ``bfset_digest`` where given."""
     config = learnt.agent.config
+    if learnt.body is not None and learnt.body != body:
+        raise LearntError(f"{learnt.source}: this agent learnt on the {learnt.body}, not on {what}; pass an agent "
+                          f"learnt on {what}")
     names = tuple(config.state_names or ())
     if names != tuple(state_names):
         raise LearntError(f"{learnt.source}: this agent is not one of {what}: it reads the state "

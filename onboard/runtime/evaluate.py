@@ -83,7 +83,8 @@ def evaluate(cfg: EvalConfig, out: TextIO = sys.stderr) -> EvalOutcome:
                                   max_episode_seconds=cfg.max_episode_seconds or source.max_episode_seconds)
     run_cfg, description = prepare(run_cfg)
     method = learnt.agent.config.actions.method
-    check_fits(learnt, state_names=description.dof_names, what=f"the {description.name}", method=source.method,
+    check_fits(learnt, body=description.name, state_names=description.dof_names, what=f"the {description.name}",
+               method=source.method,
                bfset_digest=learnt.header.get("bfset_digest"))
     log = open_run_log(Path(cfg.log_dir), f"{description.name}-{method}-seed{run_cfg.seed}-eval", learnt.agent,
                        task="crawl", robot=description.name, robot_source=description.source,

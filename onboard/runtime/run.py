@@ -36,6 +36,7 @@ from onboard import formats, kernels
 from onboard.actions import ActionConfig
 from onboard.agent import Agent, AgentConfig
 from onboard.bfset import BFSet, grid_bfset
+from onboard.learnt import Learnt, check_fits, load_learnt
 from onboard.qlambda import QLambdaConfig
 from onboard.robot import cm5
 from onboard.robot.description import IRCalibration, RobotDescription, load_description
@@ -59,7 +60,7 @@ class RunConfig:
     port: str | None = None  # None: the virtual robot
     link: str = "direct"  # or "cm5": through a CM-5/CM-510 in pass-through mode
     baud: int | None = None  # None: the link's own (1 000 000 direct, 57 600 through a CM-5)
-    method: str = "dcob"
+    method: str = "dcob"  # with agent: None takes the agent's
     bf: str | None = None  # BF-set file; None: SkyAI's 3⁵ grid at {−1.7, 0, 1.7} rad, σ = 0.5
     episodes: int = 1
     max_episode_seconds: float = 50.0
@@ -69,6 +70,7 @@ class RunConfig:
     log_dir: str = "logs"
     auto_start: bool = False
     resume: str | None = None
+    agent: str | None = None  # start from this agent file or log's last checkpoint (a new run)
     clock: str = "lockstep"  # the virtual robot's clock; real robots always run in real time
     wall_distance: float = 0.4  # m, the virtual robot's start in front of the wall
     pose_seconds: float = 2.0
@@ -394,13 +396,29 @@ def run(cfg: RunConfig, out: TextIO = sys.stderr) -> int:
             agent.abort_episode()
         log = formats.LogWriter(cfg.resume, resume=True)
     else:
-        bfset = BFSet.load(cfg.bf) if cfg.bf else default_bfset(description)
-        agent = Agent(agent_config(cfg, description), bfset)
+        if cfg.agent:
+            cfg, learnt = _carried_agent(cfg, description)
+            agent, origin = learnt.agent, {"agent_source": learnt.provenance()}
+        else:
+            bfset = BFSet.load(cfg.bf) if cfg.bf else default_bfset(description)
+            agent, origin = Agent(agent_config(cfg, description), bfset), {}
         log = open_run_log(Path(cfg.log_dir), f"{description.name}-{cfg.method}-seed{cfg.seed}", agent,
                            task="crawl", robot=description.name, robot_source=description.source,
-                           run_config=dataclasses.asdict(cfg), episodes=cfg.episodes)
+                           run_config=dataclasses.asdict(cfg), episodes=cfg.episodes, **origin)
     print(f"log: {log.path}", file=out, flush=True)
     return drive(cfg, description, agent, log, out)
+
+
+def _carried_agent(cfg: RunConfig, description: RobotDescription) -> tuple[RunConfig, Learnt]:
+    """The learner of ``cfg.agent``, checked against the robot, the method and the BF set asked
+    for; it keeps its schedules, so the run's episodes are counted on from the agent's."""
+    if cfg.resume:
+        raise RunError("--agent starts a new run and --resume continues one; pass one of them")
+    learnt = load_learnt(Path(cfg.agent))
+    check_fits(learnt, body=description.name, state_names=description.dof_names, what=f"the {description.name}",
+               method=cfg.method, bfset_digest=BFSet.load(cfg.bf).digest if cfg.bf else None)
+    return dataclasses.replace(cfg, method=learnt.agent.config.actions.method,
+                               episodes=learnt.episode + cfg.episodes), learnt
 
 
 def prepare(cfg: RunConfig) -> tuple[RunConfig, RobotDescription]:
