@@ -152,6 +152,13 @@ class Agent:
         self.core.clear()
         self.in_episode = False
 
+    def start_over(self) -> None:
+        """Make this learner the start of a new run (``--agent``): what it learnt (θ, the wires)
+        and its RNG stay, the episode counter and with it the α and τ schedules go back to 0."""
+        self.abort_episode()
+        self.episode = 0
+        self._refresh_schedules()
+
     # ------------------------------------------------------------------ internals
     def _decide(self, state: np.ndarray) -> Decision:
         index = self.core.decide(state, self.tau, self.rng.random())

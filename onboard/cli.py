@@ -177,9 +177,9 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--agent", metavar="FILE",
                      help="start a new run (its own log) from a learnt agent: an agent file of `onboard export`, or a "
                           "run log (its last checkpoint), e.g. carry what the virtual robot learnt to the real one. The "
-                          "learner keeps its state and schedules (alpha, tau); --episodes counts the new episodes, the "
-                          "log numbers them on from the agent's. The header's agent_source names the file, its SHA-256 "
-                          "and episode. Refused for an agent of another robot, or of another method or BF set than "
+                          "learner keeps what it learnt (theta, wires) and its random generator; its episodes, and the "
+                          "alpha and tau schedules, start again from 0 as in a fresh run. The header's agent_source "
+                          "names the file, its SHA-256 and episode. Refused for an agent of another robot, or of another method or BF set than "
                           "--method / --bf when given")
     run.add_argument("--clock", choices=("lockstep", "realtime"), default="lockstep",
                      help="the virtual robot's clock: lockstep runs as fast as the machine allows (default), "

@@ -109,7 +109,7 @@ def check_fits(learnt: Learnt, *, body: str, state_names: Sequence[str], what: s
                           f"({', '.join(state_names)}); pass an agent learnt on {what}")
     if method is not None and config.actions.method != method:
         raise LearntError(f"{learnt.source}: this agent's method is {config.actions.method}, not {method}; "
-                          f"leave out the method option or pass a {method} agent")
+                          f"pass --method {config.actions.method}, or a {method} agent")
     if bfset_digest is not None and learnt.agent.bfset.digest != bfset_digest:
         raise LearntError(f"{learnt.source}: this agent learnt on another BF set (digest "
                           f"{learnt.agent.bfset.digest[:12]}, the given one {bfset_digest[:12]}); leave out the "

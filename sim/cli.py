@@ -191,6 +191,11 @@ def build_parser() -> argparse.ArgumentParser:
                           "there is one (else a new run). The run's options come from the log; options given must "
                           "agree with it, except --episodes (which may extend it), --action-records and "
                           "--checkpoint-every")
+    run.add_argument("--agent", metavar="FILE",
+                     help="start from a learnt agent: an agent file of `onboard export`, or a run log (its last "
+                          "checkpoint), of the same condition, method and BF set. It keeps what it learnt (theta, "
+                          "wires), its episodes and the alpha and tau schedules start from 0; the log is "
+                          "<run name>-from-<FILE stem>, its header's agent_source names FILE, its SHA-256 and episode")
     _run_options(run, defaults)
     run.set_defaults(func=_run)
 

@@ -11,11 +11,12 @@ from pathlib import Path
 from typing import TextIO
 
 from onboard.formats import FormatError
+from onboard.learnt import LearntError
 from sim.experiment import RunConfig, RunError
 from sim.humanoid.runner import RunOutcome, execute, find_run, read_run
 
 RUN_OPTIONS = ("condition", "task", "method", "seed", "episodes", "max_episode_seconds", "physics_dt",
-               "action_records", "checkpoint_every")
+               "action_records", "checkpoint_every", "agent")
 EXIT_OK, EXIT_STOPPED, EXIT_USAGE = 0, 1, 2
 
 
@@ -52,6 +53,8 @@ def run_command(args: argparse.Namespace) -> int:
     given = {name: getattr(args, name) for name in RUN_OPTIONS if getattr(args, name) is not None}
     log_dir = Path(args.log_dir)
     try:
+        if args.resume not in (None, "auto") and args.agent:
+            raise RunError("--agent starts a new run and --resume LOG continues one; pass one of them")
         if args.resume not in (None, "auto"):
             config = dataclasses.replace(read_run(Path(args.resume)).config, **given)
         elif "condition" not in given:
@@ -64,7 +67,7 @@ def run_command(args: argparse.Namespace) -> int:
     progress = ProgressLine(f"{config.condition} {config.task} {config.method} seed {config.seed}")
     try:
         outcome = execute(config, log_dir, args.resume, progress)
-    except (RunError, FormatError) as exc:
+    except (RunError, LearntError, FormatError) as exc:
         progress.close()
         return _usage("sim run", exc)
     except KeyboardInterrupt:
@@ -82,7 +85,7 @@ def run_command(args: argparse.Namespace) -> int:
 def eval_command(args: argparse.Namespace) -> int:
     import json
 
-    from onboard.learnt import LearntError, summary_lines
+    from onboard.learnt import summary_lines
     from sim.humanoid.evaluate import evaluate
 
     signal.signal(signal.SIGTERM, _interrupt)

@@ -3,6 +3,7 @@ into every run log's header; importing it does not import PyBullet."""
 from __future__ import annotations
 
 from dataclasses import dataclass
+from pathlib import Path
 
 from onboard.actions import METHODS
 from sim.conditions import condition as find_condition
@@ -51,6 +52,7 @@ class RunConfig:
     physics_dt: float | None = None  # None: the world's default step
     action_records: str = "every-100,last-10"  # see ActionRecords
     checkpoint_every: int = 100
+    agent: str | None = None  # start from this agent file or log's last checkpoint (sim run --agent)
 
     def __post_init__(self) -> None:
         cond = find_condition(self.condition)  # the ValueError lists the conditions
@@ -71,4 +73,5 @@ class RunConfig:
 
     @property
     def name(self) -> str:
-        return f"humanoid-{self.condition}-{self.task}-{self.method}-seed{self.seed}"
+        start = f"-from-{Path(self.agent).stem}" if self.agent else ""  # another run than the fresh one
+        return f"humanoid-{self.condition}-{self.task}-{self.method}-seed{self.seed}{start}"

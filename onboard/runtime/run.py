@@ -411,14 +411,14 @@ def run(cfg: RunConfig, out: TextIO = sys.stderr) -> int:
 
 def _carried_agent(cfg: RunConfig, description: RobotDescription) -> tuple[RunConfig, Learnt]:
     """The learner of ``cfg.agent``, checked against the robot, the method and the BF set asked
-    for; it keeps its schedules, so the run's episodes are counted on from the agent's."""
+    for, as the start of a new run (its episodes and schedules from 0)."""
     if cfg.resume:
         raise RunError("--agent starts a new run and --resume continues one; pass one of them")
     learnt = load_learnt(Path(cfg.agent))
     check_fits(learnt, body=description.name, state_names=description.dof_names, what=f"the {description.name}",
                method=cfg.method, bfset_digest=BFSet.load(cfg.bf).digest if cfg.bf else None)
-    return dataclasses.replace(cfg, method=learnt.agent.config.actions.method,
-                               episodes=learnt.episode + cfg.episodes), learnt
+    learnt.agent.start_over()
+    return dataclasses.replace(cfg, method=learnt.agent.config.actions.method), learnt
 
 
 def prepare(cfg: RunConfig) -> tuple[RunConfig, RobotDescription]:

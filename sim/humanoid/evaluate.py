@@ -45,7 +45,7 @@ def evaluate(path: Path, episode: int | None = None, episodes: int = 5, log_dir:
     if max_episode_seconds is not None:
         config = dataclasses.replace(config, max_episode_seconds=max_episode_seconds)
     n_dof = find_condition(config.condition).n_dof
-    check_fits(learnt, state_names=state_names(n_dof), what=f"the humanoid's {config.condition}",
+    check_fits(learnt, body=config.condition, state_names=state_names(n_dof), what=f"the humanoid's {config.condition}",
                method=config.method, bfset_digest=logged.header.get("bfset_digest"))
     with make_env(config) as env:
         log = open_run_log(Path(log_dir), f"{config.name}-eval", learnt.agent, condition=config.condition,

@@ -34,14 +34,16 @@ from typing import Callable, Literal
 
 from onboard.agent import Agent, GreedyPolicy
 from onboard.formats import LogWriter, pack, read_log, unpack
+from onboard.learnt import check_fits, load_learnt
 from onboard.runlog import open_run_log, package_versions
+from sim.conditions import condition as find_condition, state_names
 from sim.experiment import ActionRecords, RunConfig, RunError
 from sim.humanoid.env import HumanoidEnv
 from sim.humanoid.episode import make_agent, run_episode
 from sim.humanoid.tasks import task as find_task
 
 END_REASONS = {"time": "time-limit", "return": "return-floor"}  # the words of onboard run's logs
-IDENTITY = ("condition", "task", "method", "seed")  # one log per such run in a log folder
+IDENTITY = ("condition", "task", "method", "seed", "agent")  # one log per such run in a log folder
 RESULT_FIELDS = IDENTITY + ("max_episode_seconds", "physics_dt")  # what else changes the returns
 
 Progress = Callable[[int, int, float], None]  # (episodes done, of total, the last return)
@@ -87,6 +89,20 @@ def _make_agent(config: RunConfig) -> Agent:
         return make_agent(config.condition, config.method, config.seed)
     except FileNotFoundError as exc:  # an allocated BF set not generated yet
         raise RunError(str(exc)) from None
+
+
+def _starting_agent(config: RunConfig) -> tuple[Agent, dict]:
+    """A fresh learner, or with ``config.agent`` that agent (checked against the condition, the
+    method and the BF set) started over; and what the log header says of where it came from."""
+    if config.agent is None:
+        return _make_agent(config), {}
+    cond = find_condition(config.condition)
+    learnt = load_learnt(Path(config.agent))
+    bfset = cond.bfset()
+    check_fits(learnt, body=cond.name, state_names=state_names(cond.n_dof), what=f"the humanoid's {cond.name}",
+               method=config.method, bfset_digest=bfset.digest if bfset is not None else None)
+    learnt.agent.start_over()
+    return learnt.agent, {"agent_source": learnt.provenance()}
 
 
 def read_run(path: Path) -> LoggedRun:
@@ -163,13 +179,14 @@ def execute(config: RunConfig, log_dir: Path, resume: str | Path | None = None,
 def _learn(config: RunConfig, log_dir: Path, logged: LoggedRun | None, progress: Progress | None) -> RunOutcome:
     with make_env(config) as env:
         if logged is None:
-            agent = _make_agent(config)
+            agent, origin = _starting_agent(config)
             log = open_run_log(Path(log_dir), config.name, agent, condition=config.condition,
                                task=config.task, run=dataclasses.asdict(config), env=env.config.to_dict(),
-                               episodes=config.episodes, packages=logged_versions())
+                               episodes=config.episodes, packages=logged_versions(), **origin)
             returns: list[float] = []
         else:
-            agent = Agent.from_state_dict(logged.checkpoint, str(logged.path)) if logged.checkpoint else _make_agent(config)
+            agent = (Agent.from_state_dict(logged.checkpoint, str(logged.path)) if logged.checkpoint
+                     else _starting_agent(config)[0])
             _check_unchanged(logged, env, agent)
             log = LogWriter(logged.path, resume=True)  # trims a record cut off by the kill
             returns = list(logged.returns)
