@@ -312,9 +312,14 @@ class GreedyPolicy:
         return state
 
     def _decide(self, state: np.ndarray) -> Decision:
-        index = self.core.decide(state, 0.0, 0.0)  # observes with θ and selects; learning happens only in step/learn
+        index = self._select(state)
         self.core.advance()
         return _chosen_decision(self.core, self.space, index, state)
+
+    def _select(self, state: np.ndarray) -> int:
+        # τ = 0 and the draw 0: the first of the maxima. decide() observes with θ and selects; θ, the
+        # wires and the traces change only in the core's step/learn, which are never called here.
+        return self.core.decide(state, 0.0, 0.0)
 
 
 def _chosen_decision(core, space: ActionSpace, index: int, state: np.ndarray) -> Decision:

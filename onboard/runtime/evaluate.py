@@ -79,7 +79,7 @@ def evaluate(cfg: EvalConfig, out: TextIO = sys.stderr) -> EvalOutcome:
                           "start a run from it with `onboard run --agent`")
     source = source_run_config(learnt.header, path)
     reach = {name: getattr(cfg, name) for name in REACH_OPTIONS}
-    run_cfg = dataclasses.replace(source, **reach, episodes=cfg.episodes, resume=None, latency_ms=None,
+    run_cfg = dataclasses.replace(source, **reach, episodes=cfg.episodes, resume=None, agent=None, latency_ms=None,
                                   max_episode_seconds=cfg.max_episode_seconds or source.max_episode_seconds)
     run_cfg, description = prepare(run_cfg)
     method = learnt.agent.config.actions.method

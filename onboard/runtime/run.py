@@ -389,6 +389,8 @@ def run(cfg: RunConfig, out: TextIO = sys.stderr) -> int:
     SIGTERM is turned into KeyboardInterrupt, so a stopped run takes the same way out as
     Ctrl-C: torque off, log closed; only the episode in progress is lost.
     """
+    if cfg.resume and cfg.agent:
+        raise RunError("--agent starts a new run and --resume continues one; pass one of them")
     cfg, description = prepare(cfg)
     if cfg.resume:
         agent = Agent.from_state_dict(_last_checkpoint(Path(cfg.resume)), source=cfg.resume)
@@ -412,8 +414,6 @@ def run(cfg: RunConfig, out: TextIO = sys.stderr) -> int:
 def _carried_agent(cfg: RunConfig, description: RobotDescription) -> tuple[RunConfig, Learnt]:
     """The learner of ``cfg.agent``, checked against the robot, the method and the BF set asked
     for, as the start of a new run (its episodes and schedules from 0)."""
-    if cfg.resume:
-        raise RunError("--agent starts a new run and --resume continues one; pass one of them")
     learnt = load_learnt(Path(cfg.agent))
     check_fits(learnt, body=description.name, state_names=description.dof_names, what=f"the {description.name}",
                method=cfg.method, bfset_digest=BFSet.load(cfg.bf).digest if cfg.bf else None)
