@@ -9,6 +9,7 @@ refusals of bad input.
 from __future__ import annotations
 
 import contextlib
+import importlib.util
 import io
 import json
 import subprocess
@@ -25,16 +26,23 @@ from onboard.demo import run_toy_demo
 from onboard.formats import file_digest, pack, read_log, write_document
 from onboard.learnt import LearntError, export, load_learnt
 
+_spec = importlib.util.spec_from_file_location(
+    "log_fixtures", Path(__file__).resolve().parents[1] / "offline" / "fixtures.py")
+fixtures = importlib.util.module_from_spec(_spec)
+sys.modules[_spec.name] = fixtures
+_spec.loader.exec_module(fixtures)  # rewrite_header: a log copy with header fields changed
+
 ROOT = Path(__file__).resolve().parents[2]
 TRAINED_EPISODES = 300  # the demo's default: the dcob learner reaches the goal in ≥ 90 % of the last 20
 MARGIN = 5.0  # the greedy return must beat the random policy's mean by this much (returns: −1/s, +5 at the goal)
 
 
 def _learner_bytes(agent: Agent) -> bytes:
-    """θ, the wires, the trace (as stored), the RNG and the schedules, packed bit for bit."""
-    core = agent.core.state()
-    return pack({"theta": agent.core.theta, "wires": agent.core.wires, "trace": core.get("trace"),
-                 "rng": agent.state_dict()["rng"], "episode": agent.episode, "alpha": agent.alpha, "tau": agent.tau})
+    """θ, the wires, the traces, the RNG and the schedules, packed bit for bit (all but the
+    decision slots, which hold the last choice)."""
+    core = {k: v for k, v in agent.core.state().items() if k not in ("prev", "next")}
+    return pack({"core": core, "rng": agent.state_dict()["rng"], "episode": agent.episode, "alpha": agent.alpha,
+                 "tau": agent.tau})
 
 
 @pytest.fixture(scope="module")
@@ -220,7 +228,7 @@ def test_onboard_eval_bad_input_is_one_line_exit_2(spider_log, toy_log, tmp_path
     elif case == "humanoid-or-toy-log":
         log, needle = toy_log, "not a log of `onboard run`"
     elif case == "other-bf-set":
-        log, needle = _rewrite_header(spider_log, tmp_path / spider_log.name, bfset_digest="0" * 64), "another BF set"
+        log, needle = fixtures.rewrite_header(spider_log, tmp_path / spider_log.name, bfset_digest="0" * 64), "another BF set"
     elif case == "agent-file":
         log, needle = tmp_path / "agent.msgpack", "an agent file has no robot run"
         export(load_learnt(spider_log), log)
@@ -247,15 +255,3 @@ def test_onboard_run_refuses_an_agent_that_does_not_fit(spider_log, tmp_path, ar
     assert err.startswith("onboard run: ") and len(err.splitlines()) == 1 and needle in err, err
     assert not (tmp_path / "logs").exists()
 
-
-def _rewrite_header(src: Path, dst: Path, **changes) -> Path:
-    """A copy of a log with header fields changed; the records stay byte-identical."""
-    import msgpack
-
-    data = src.read_bytes()
-    unpacker = msgpack.Unpacker(raw=False, strict_map_key=False, max_buffer_size=len(data))
-    unpacker.feed(data)
-    unpacker.skip()
-    header = {**read_log(src).header, **changes}
-    dst.write_bytes(pack(header) + data[unpacker.tell():])
-    return dst
