@@ -45,6 +45,14 @@ def test_learning_curves_notebook_on_fixture_logs(toy_logs):
     assert "image/png" in text and "dcob" in text and "grid3" in text
 
 
+def test_learning_curves_notebook_on_compact_logs(toy_logs, tmp_path):
+    from offline.compact import compact_logs
+
+    compact_logs(toy_logs.paths, tmp_path)  # header and episode records only, as committed to notebooks/data/
+    text = _outputs(_execute("learning_curves.ipynb", {"DCOB_LOG_DIR": str(tmp_path)}))
+    assert "image/png" in text and "dcob" in text and "grid3" in text
+
+
 def test_bf_allocation_notebook(tmp_path):
     notebook = _execute("bf_allocation.ipynb", {"DCOB_NB_QUICK": "1"})
     text = _outputs(notebook)
