@@ -341,8 +341,8 @@ def load_runs(paths_or_dirs: str | os.PathLike | Iterable[str | os.PathLike], *,
                          "_fingerprint": _fingerprint(header)})
     if not run_rows and evaluation_rows:
         raise FormatError(f"only evaluation logs (onboard eval / sim eval) among the given paths "
-                          f"({', '.join(r['path'] for r in evaluation_rows)}); learning curves need the logs of learning "
-                          "runs (load_runs(..., evaluations=True) reads these)")
+                          f"({', '.join(r['path'] for r in evaluation_rows)}); learning curves need the logs of "
+                          "learning runs (load_runs(..., evaluations=True) reads these)")
     if not run_rows:
         where = ", ".join(str(p) for p, _ in skipped)
         raise FormatError(f"no run logs among the given paths (skipped {where}); pass run logs or directories "

@@ -179,8 +179,8 @@ def build_parser() -> argparse.ArgumentParser:
                           "run log (its last checkpoint), e.g. carry what the virtual robot learnt to the real one. The "
                           "learner keeps what it learnt (theta, wires) and its random generator; its episodes, and the "
                           "alpha and tau schedules, start again from 0 as in a fresh run. The header's agent_source "
-                          "names the file, its SHA-256 and episode. Refused for an agent of another robot, or of another method or BF set than "
-                          "--method / --bf when given")
+                          "names the file, its SHA-256 and episode. Refused for an agent of another robot, or of "
+                          "another method or BF set than --method / --bf when given")
     run.add_argument("--clock", choices=("lockstep", "realtime"), default="lockstep",
                      help="the virtual robot's clock: lockstep runs as fast as the machine allows (default), "
                           "realtime as a real robot; ignored with --port")
@@ -246,7 +246,8 @@ def build_parser() -> argparse.ArgumentParser:
         epilog="examples:\n  onboard export logs/king-spider-dcob-seed0-....msgpack --out agent.msgpack\n"
                "  onboard export logs/humanoid-5dof-grid-crawl-dcob-seed0-....msgpack --episode 500 --out h.msgpack",
     )
-    export.add_argument("log", type=Path, help="a run log with at least one checkpoint (onboard run, sim run, demo-toy)")
+    export.add_argument("log", type=Path,
+                        help="a run log with at least one checkpoint (onboard run, sim run, demo-toy)")
     export.add_argument("--episode", type=int, metavar="N",
                         help="the checkpoint after N learnt episodes (default: the log's last)")
     export.add_argument("--out", type=Path, required=True, help="the agent file to write (replaced if it exists)")

@@ -135,7 +135,8 @@ def summarize(records: Sequence[dict], goal_end: str | None = None) -> dict[str,
         for e in episodes:
             e["time_to_goal"] = e["duration"] if e["end_reason"] == goal_end else None
         reached = [e["time_to_goal"] for e in episodes if e["time_to_goal"] is not None]
-        summary.update(goal=goal_end, reached=len(reached), mean_time_to_goal=statistics.fmean(reached) if reached else None)
+        summary.update(goal=goal_end, reached=len(reached),
+                       mean_time_to_goal=statistics.fmean(reached) if reached else None)
     return summary
 
 

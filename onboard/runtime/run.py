@@ -34,7 +34,7 @@ from typing import TextIO
 
 from onboard import formats, kernels
 from onboard.actions import ActionConfig
-from onboard.agent import Agent, AgentConfig
+from onboard.agent import Agent, AgentConfig, GreedyPolicy
 from onboard.bfset import BFSet, grid_bfset
 from onboard.learnt import Learnt, check_fits, load_learnt
 from onboard.qlambda import QLambdaConfig
@@ -60,7 +60,7 @@ class RunConfig:
     port: str | None = None  # None: the virtual robot
     link: str = "direct"  # or "cm5": through a CM-5/CM-510 in pass-through mode
     baud: int | None = None  # None: the link's own (1 000 000 direct, 57 600 through a CM-5)
-    method: str = "dcob"  # with agent: None takes the agent's
+    method: str | None = "dcob"  # None, with agent: the agent's
     bf: str | None = None  # BF-set file; None: SkyAI's 3⁵ grid at {−1.7, 0, 1.7} rad, σ = 0.5
     episodes: int = 1
     max_episode_seconds: float = 50.0
@@ -439,8 +439,8 @@ def prepare(cfg: RunConfig) -> tuple[RunConfig, RobotDescription]:
     return cfg, description
 
 
-def drive(cfg: RunConfig, description: RobotDescription, agent, log: formats.LogWriter, out: TextIO,
-          runner: type[Runner] = Runner) -> int:
+def drive(cfg: RunConfig, description: RobotDescription, agent: Agent | GreedyPolicy, log: formats.LogWriter,
+          out: TextIO, runner: type[Runner] = Runner) -> int:
     """Reach the robot at ``cfg.port``, or start the virtual one, and run ``runner`` there with
     the operator keys; the log is closed on the way out."""
     with log, OperatorKeys(out=out) as keys:

@@ -73,7 +73,8 @@ def test_an_evaluation_leaves_the_learner_bit_for_bit_as_it_was(toy_log):
     results = [toy.run_episode(policy, toy.ToyMaze()) for _ in range(3)]
     assert policy.episode == 3 and all(r.actions > 0 for r in results)
     assert _learner_bytes(learnt.agent) == before
-    assert pack(learnt.agent.state_dict()["core"]["theta"]) == pack(read_log(toy_log).records[-1]["agent"]["core"]["theta"])
+    logged = read_log(toy_log).records[-1]["agent"]["core"]["theta"]
+    assert pack(learnt.agent.state_dict()["core"]["theta"]) == pack(logged)
 
 
 def test_a_greedy_episode_repeats_exactly_and_beats_a_random_policy(toy_log):
@@ -228,7 +229,8 @@ def test_onboard_eval_bad_input_is_one_line_exit_2(spider_log, toy_log, tmp_path
     elif case == "humanoid-or-toy-log":
         log, needle = toy_log, "not a log of `onboard run`"
     elif case == "other-bf-set":
-        log, needle = fixtures.rewrite_header(spider_log, tmp_path / spider_log.name, bfset_digest="0" * 64), "another BF set"
+        log = fixtures.rewrite_header(spider_log, tmp_path / spider_log.name, bfset_digest="0" * 64)
+        needle = "another BF set"
     elif case == "agent-file":
         log, needle = tmp_path / "agent.msgpack", "an agent file has no robot run"
         export(load_learnt(spider_log), log)
