@@ -17,29 +17,81 @@ def _demo_toy(args: argparse.Namespace) -> int:
 
 
 def _run(args: argparse.Namespace) -> int:
-    from onboard.robot.description import DescriptionError
-    from onboard.robot.protocol import PortError
-    from onboard.robot.robot import MissingDevices
-    from onboard.runtime.run import RunConfig, RunError, run
-    from onboard.runtime.virtual import SimulatorMissing
+    from onboard.runtime.run import RunConfig, run
 
-    config = RunConfig(robot=args.robot, port=args.port, link=args.link, baud=args.baud, method=args.method, bf=args.bf,
+    method = args.method or (None if args.agent else "dcob")  # None: the agent's
+    config = RunConfig(robot=args.robot, port=args.port, link=args.link, baud=args.baud, method=method, bf=args.bf,
                        episodes=args.episodes, max_episode_seconds=args.max_episode_seconds, seed=args.seed,
                        log_dir=str(args.log_dir), auto_start=args.auto_start, resume=args.resume, clock=args.clock,
                        max_temperature=args.max_temperature, max_overloads_in_row=args.max_overloads,
-                       state_source=args.state,
+                       state_source=args.state, agent=args.agent,
                        wall_distance=args.wall_distance)
+    return _on_the_robot("onboard run", lambda: run(config),
+                         "the log keeps every complete episode (--resume LOG continues)")
+
+
+def _eval(args: argparse.Namespace) -> int:
+    import json
+
+    from onboard.learnt import summary_lines
+    from onboard.runtime.evaluate import EvalConfig, evaluate
+
+    config = EvalConfig(log=args.log, episode=args.episode, episodes=args.episodes, port=args.port, link=args.link,
+                        baud=args.baud, clock=args.clock, auto_start=args.auto_start, log_dir=str(args.log_dir),
+                        max_episode_seconds=args.max_episode_seconds)
+    outcomes = []
+
+    def evaluation() -> int:
+        outcomes.append(evaluate(config))
+        return outcomes[0].exit_code
+
+    code = _on_the_robot("onboard eval", evaluation, "the evaluation log keeps every complete episode")
+    if outcomes:
+        outcome = outcomes[0]
+        if args.json:
+            print(json.dumps({"log": str(outcome.log), "source": args.log, "exit_code": code, **outcome.summary}))
+        else:
+            print("\n".join(summary_lines(outcome.summary, goal="the wall")))
+    return code
+
+
+def _export(args: argparse.Namespace) -> int:
+    from onboard.formats import FormatError
+    from onboard.learnt import LearntError, export, load_learnt
+
     try:
-        return run(config)
+        learnt = load_learnt(args.log, args.episode)
+        if args.out.exists() and args.out.samefile(args.log):
+            raise LearntError(f"--out {args.out} is the log itself; pass another file")
+        export(learnt, args.out)
+    except (LearntError, FormatError, OSError) as exc:
+        print(f"onboard export: {exc}", file=sys.stderr)
+        return 2
+    print(f"wrote {args.out}: the {learnt.body or 'unknown body'}'s {learnt.agent.config.actions.method} learner after "
+          f"{learnt.episode} episodes, from {args.log}")
+    return 0
+
+
+def _on_the_robot(command: str, call, interrupted: str) -> int:
+    """Run ``call`` (which reaches the robot) and turn each way out into its exit status and one line."""
+    from onboard.formats import FormatError
+    from onboard.learnt import LearntError
+    from onboard.robot.description import DescriptionError
+    from onboard.robot.protocol import PortError
+    from onboard.robot.robot import MissingDevices
+    from onboard.runtime.run import RunError
+    from onboard.runtime.virtual import SimulatorMissing
+
+    try:
+        return call()
     except KeyboardInterrupt:
-        print("\nonboard run: interrupted; torque is off, the log keeps every complete episode (--resume LOG "
-              "continues)", file=sys.stderr)
+        print(f"\n{command}: interrupted; torque is off, {interrupted}", file=sys.stderr)
         return 130
     except (MissingDevices, PortError) as exc:  # the robot is not reachable (PortError: opening the port)
-        print(f"onboard run: {exc}", file=sys.stderr)
+        print(f"{command}: {exc}", file=sys.stderr)
         return 3
-    except (RunError, SimulatorMissing, DescriptionError, OSError, ValueError) as exc:
-        print(f"onboard run: {exc}", file=sys.stderr)
+    except (RunError, LearntError, FormatError, SimulatorMissing, DescriptionError, OSError, ValueError) as exc:
+        print(f"{command}: {exc}", file=sys.stderr)
         return 2
 
 
@@ -58,6 +110,9 @@ def build_parser() -> argparse.ArgumentParser:
         formatter_class=argparse.RawDescriptionHelpFormatter,
         epilog="examples:\n"
                "  onboard run --auto-start --episodes 3\n"
+               "  onboard eval logs/king-spider-dcob-seed0-....msgpack --auto-start\n"
+               "  onboard export logs/king-spider-dcob-seed0-....msgpack --out agent.msgpack\n"
+               "  onboard run --port /dev/ttyUSB0 --agent agent.msgpack --episodes 20\n"
                "  onboard demo-toy --method dcob --episodes 300 --seed 0\n"
                "  onboard bench --json\n"
                "  onboard bench --robot --port /dev/ttyUSB0",
@@ -110,7 +165,7 @@ def build_parser() -> argparse.ArgumentParser:
                           "virtual robot (default: direct)")
     run.add_argument("--baud", type=int,
                      help="port speed in bps (default: 1000000 direct, 57600 with --link cm5)")
-    run.add_argument("--method", choices=METHODS, default="dcob", help="action space (default: dcob)")
+    run.add_argument("--method", choices=METHODS, help="action space (default: dcob; with --agent the agent's)")
     run.add_argument("--bf", help="BF-set file (default: SkyAI's 3^5 grid at {-1.7, 0, 1.7} rad, sigma 0.5)")
     run.add_argument("--episodes", type=int, default=1, help="episodes in the run, resumed ones included (default: 1)")
     run.add_argument("--max-episode-seconds", type=float, default=50.0, help="episode time limit (default: 50)")
@@ -119,6 +174,13 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--auto-start", action="store_true",
                      help="start every episode without the start key (scripted and test runs)")
     run.add_argument("--resume", metavar="LOG", help="continue the run of this log from its last checkpoint")
+    run.add_argument("--agent", metavar="FILE",
+                     help="start a new run (its own log) from a learnt agent: an agent file of `onboard export`, or a "
+                          "run log (its last checkpoint), e.g. carry what the virtual robot learnt to the real one. The "
+                          "learner keeps what it learnt (theta, wires) and its random generator; its episodes, and the "
+                          "alpha and tau schedules, start again from 0 as in a fresh run. The header's agent_source "
+                          "names the file, its SHA-256 and episode. Refused for an agent of another robot, or of "
+                          "another method or BF set than --method / --bf when given")
     run.add_argument("--clock", choices=("lockstep", "realtime"), default="lockstep",
                      help="the virtual robot's clock: lockstep runs as fast as the machine allows (default), "
                           "realtime as a real robot; ignored with --port")
@@ -136,6 +198,60 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--state", choices=("measured", "commanded"), default="measured",
                      help="state x from the measured joint angles (default) or from the last commanded ones")
     run.set_defaults(func=_run)
+
+    evaluation = sub.add_parser(
+        "eval",
+        help="run a learnt motion again, greedily and without learning, on the robot or the virtual one",
+        description="Load the learner of a run log's last checkpoint (or --episode N's) and run --episodes greedy "
+                    "episodes: the action of highest Q at every decision (tau = 0; ties to the lowest action index), "
+                    "no update, theta and traces untouched. The robot is reached exactly as `onboard run` reaches it "
+                    "(without --port the virtual robot), with the same keys, safety checks and torque-off paths, "
+                    "under the source run's episode settings (time limit, return floor, fall penalty, wall "
+                    "distance). Writes a new log (<robot>-<method>-seed<seed>-eval-<UTC time>.msgpack) whose "
+                    "header's 'evaluation' names the source log, its SHA-256 and the checkpoint's episode; prints "
+                    "each episode's return, end reason and time to the wall, and the mean ± SD of the returns.",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        epilog="examples:\n"
+               "  onboard eval logs/king-spider-dcob-seed0-....msgpack --auto-start            # the virtual robot\n"
+               "  onboard eval logs/king-spider-dcob-seed0-....msgpack --episode 40 --episodes 10 --auto-start --json\n"
+               "  onboard eval logs/king-spider-dcob-seed0-....msgpack --port /dev/ttyUSB0",
+    )
+    evaluation.add_argument("log", help="a log of `onboard run` with at least one checkpoint")
+    evaluation.add_argument("--episode", type=int, metavar="N",
+                            help="the checkpoint after N learnt episodes (default: the log's last)")
+    evaluation.add_argument("--episodes", type=int, default=5, metavar="K", help="greedy episodes to run (default: 5)")
+    evaluation.add_argument("--port", help="serial port of the robot, as for `onboard run` (default: start the "
+                                           "virtual robot of the log)")
+    evaluation.add_argument("--link", choices=("direct", "cm5"), default="direct",
+                            help="the link to the robot, as for `onboard run` (default: direct)")
+    evaluation.add_argument("--baud", type=int, help="port speed in bps (default: the link's)")
+    evaluation.add_argument("--clock", choices=("lockstep", "realtime"), default="lockstep",
+                            help="the virtual robot's clock (default: lockstep); ignored with --port")
+    evaluation.add_argument("--auto-start", action="store_true", help="start every episode without the start key")
+    evaluation.add_argument("--max-episode-seconds", type=float,
+                            help="episode time limit (default: the source run's)")
+    evaluation.add_argument("--log-dir", type=Path, default=DEFAULT_LOG_DIR,
+                            help="where the evaluation log goes (default: logs/)")
+    evaluation.add_argument("--json", action="store_true",
+                            help="print one JSON object (log, source, episodes, mean_return, sd_return, ...) on stdout")
+    evaluation.set_defaults(func=_eval)
+
+    export = sub.add_parser(
+        "export", help="write the learner of a run log's checkpoint to an agent file (for --agent)",
+        description="Write the learner of a run log's last checkpoint (or --episode N's) as an agent file "
+                    "(a 'dcob-agent' msgpack document: Agent.save, plus where it came from: the log, its SHA-256, "
+                    "the episode and the robot or humanoid condition). `onboard run --agent` and `sim run --agent` "
+                    "start a new run from it; Agent.load reads it in Python.",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        epilog="examples:\n  onboard export logs/king-spider-dcob-seed0-....msgpack --out agent.msgpack\n"
+               "  onboard export logs/humanoid-5dof-grid-crawl-dcob-seed0-....msgpack --episode 500 --out h.msgpack",
+    )
+    export.add_argument("log", type=Path,
+                        help="a run log with at least one checkpoint (onboard run, sim run, demo-toy)")
+    export.add_argument("--episode", type=int, metavar="N",
+                        help="the checkpoint after N learnt episodes (default: the log's last)")
+    export.add_argument("--out", type=Path, required=True, help="the agent file to write (replaced if it exists)")
+    export.set_defaults(func=_export)
 
     bench = sub.add_parser(
         "bench",

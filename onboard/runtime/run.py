@@ -34,8 +34,9 @@ from typing import TextIO
 
 from onboard import formats, kernels
 from onboard.actions import ActionConfig
-from onboard.agent import Agent, AgentConfig
+from onboard.agent import Agent, AgentConfig, GreedyPolicy
 from onboard.bfset import BFSet, grid_bfset
+from onboard.learnt import Learnt, check_fits, load_learnt
 from onboard.qlambda import QLambdaConfig
 from onboard.robot import cm5
 from onboard.robot.description import IRCalibration, RobotDescription, load_description
@@ -59,7 +60,7 @@ class RunConfig:
     port: str | None = None  # None: the virtual robot
     link: str = "direct"  # or "cm5": through a CM-5/CM-510 in pass-through mode
     baud: int | None = None  # None: the link's own (1 000 000 direct, 57 600 through a CM-5)
-    method: str = "dcob"
+    method: str | None = "dcob"  # None, with agent: the agent's
     bf: str | None = None  # BF-set file; None: SkyAI's 3⁵ grid at {−1.7, 0, 1.7} rad, σ = 0.5
     episodes: int = 1
     max_episode_seconds: float = 50.0
@@ -69,6 +70,7 @@ class RunConfig:
     log_dir: str = "logs"
     auto_start: bool = False
     resume: str | None = None
+    agent: str | None = None  # start from this agent file or log's last checkpoint (a new run)
     clock: str = "lockstep"  # the virtual robot's clock; real robots always run in real time
     wall_distance: float = 0.4  # m, the virtual robot's start in front of the wall
     pose_seconds: float = 2.0
@@ -146,7 +148,7 @@ class Runner:
             return EXIT_OK
         except RunFault as exc:
             self.say(f"stopped: {exc}")
-            self.say(f"torque is off; fix the cause, then continue with `onboard run --resume {self.log.path}`")
+            self.say(f"torque is off; fix the cause, then {self.next_step()}")
             return EXIT_FAULT
         except (CommError, PortError, ServoError) as exc:  # outside an episode (set-up, initial pose)
             self.fault(exc)
@@ -179,7 +181,11 @@ class Runner:
         self.say(f"fault: {exc}")
         self.log.write("fault", episode=self.agent.episode, error=type(exc).__name__, message=str(exc))
         self.checkpoint()
-        self.say(f"torque is off; fix the cause, then continue with `onboard run --resume {self.log.path}`")
+        self.say(f"torque is off; fix the cause, then {self.next_step()}")
+
+    def next_step(self) -> str:
+        """What to do once the cause of a fault is fixed."""
+        return f"continue with `onboard run --resume {self.log.path}`"
 
     def checkpoint(self) -> None:
         self.log.write("checkpoint", episode=self.agent.episode, agent=self.agent.state_dict())
@@ -383,6 +389,41 @@ def run(cfg: RunConfig, out: TextIO = sys.stderr) -> int:
     SIGTERM is turned into KeyboardInterrupt, so a stopped run takes the same way out as
     Ctrl-C: torque off, log closed; only the episode in progress is lost.
     """
+    if cfg.resume and cfg.agent:
+        raise RunError("--agent starts a new run and --resume continues one; pass one of them")
+    cfg, description = prepare(cfg)
+    if cfg.resume:
+        agent = Agent.from_state_dict(_last_checkpoint(Path(cfg.resume)), source=cfg.resume)
+        if agent.in_episode:
+            agent.abort_episode()
+        log = formats.LogWriter(cfg.resume, resume=True)
+    else:
+        if cfg.agent:
+            cfg, learnt = _carried_agent(cfg, description)
+            agent, origin = learnt.agent, {"agent_source": learnt.provenance()}
+        else:
+            bfset = BFSet.load(cfg.bf) if cfg.bf else default_bfset(description)
+            agent, origin = Agent(agent_config(cfg, description), bfset), {}
+        log = open_run_log(Path(cfg.log_dir), f"{description.name}-{cfg.method}-seed{cfg.seed}", agent,
+                           task="crawl", robot=description.name, robot_source=description.source,
+                           run_config=dataclasses.asdict(cfg), episodes=cfg.episodes, **origin)
+    print(f"log: {log.path}", file=out, flush=True)
+    return drive(cfg, description, agent, log, out)
+
+
+def _carried_agent(cfg: RunConfig, description: RobotDescription) -> tuple[RunConfig, Learnt]:
+    """The learner of ``cfg.agent``, checked against the robot, the method and the BF set asked
+    for, as the start of a new run (its episodes and schedules from 0)."""
+    learnt = load_learnt(Path(cfg.agent))
+    check_fits(learnt, body=description.name, state_names=description.dof_names, what=f"the {description.name}",
+               method=cfg.method, bfset_digest=BFSet.load(cfg.bf).digest if cfg.bf else None)
+    learnt.agent.start_over()
+    return dataclasses.replace(cfg, method=learnt.agent.config.actions.method), learnt
+
+
+def prepare(cfg: RunConfig) -> tuple[RunConfig, RobotDescription]:
+    """Check the options, turn SIGTERM into KeyboardInterrupt and load the robot's description;
+    returns the config as the log records it (the link's speed filled in)."""
     if cfg.state_source not in ("measured", "commanded"):
         raise RunError(f"state source {cfg.state_source!r}: use measured or commanded")
     if not 0 < cfg.wall_distance < 10:
@@ -395,21 +436,16 @@ def run(cfg: RunConfig, out: TextIO = sys.stderr) -> int:
     description = load_description(robot_name)
     if not cfg.auto_start and not sys.stdin.isatty():
         raise RunError("standard input is not a terminal, so the start key cannot be read: pass --auto-start")
-    if cfg.resume:
-        agent = Agent.from_state_dict(_last_checkpoint(Path(cfg.resume)), source=cfg.resume)
-        if agent.in_episode:
-            agent.abort_episode()
-        log = formats.LogWriter(cfg.resume, resume=True)
-    else:
-        bfset = BFSet.load(cfg.bf) if cfg.bf else default_bfset(description)
-        agent = Agent(agent_config(cfg, description), bfset)
-        log = open_run_log(Path(cfg.log_dir), f"{description.name}-{cfg.method}-seed{cfg.seed}", agent,
-                           task="crawl", robot=description.name, robot_source=description.source,
-                           run_config=dataclasses.asdict(cfg), episodes=cfg.episodes)
-    print(f"log: {log.path}", file=out, flush=True)
+    return cfg, description
+
+
+def drive(cfg: RunConfig, description: RobotDescription, agent: Agent | GreedyPolicy, log: formats.LogWriter,
+          out: TextIO, runner: type[Runner] = Runner) -> int:
+    """Reach the robot at ``cfg.port``, or start the virtual one, and run ``runner`` there with
+    the operator keys; the log is closed on the way out."""
     with log, OperatorKeys(out=out) as keys:
         if cfg.port is not None:
-            return _run_on(cfg.port, cfg, description, agent, log, keys, out)
+            return _run_on(cfg.port, cfg, description, agent, log, keys, out, runner=runner)
         from onboard.runtime.virtual import VirtualOperator, VirtualRobotProcess
 
         virtual = VirtualRobotProcess(description.name, clock=cfg.clock, control_period=description.control_period,
@@ -423,7 +459,7 @@ def run(cfg: RunConfig, out: TextIO = sys.stderr) -> int:
                 description = dataclasses.replace(description, ir_calibration=IRCalibration(
                     c["model"], float(c["a"]), float(c["b"]), c["unit"]))
             operator = VirtualOperator(virtual, presses_fell=description.operator_reports_falls)
-            return _run_on(port, cfg, description, agent, log, keys, out, operator)
+            return _run_on(port, cfg, description, agent, log, keys, out, operator, runner)
 
 
 def _latency_ms(cfg: RunConfig) -> float:
@@ -440,11 +476,11 @@ def _latency_ms(cfg: RunConfig) -> float:
 
 
 def _run_on(port: str, cfg: RunConfig, description: RobotDescription, agent: Agent, log: formats.LogWriter,
-            keys: OperatorKeys, out: TextIO, operator=None) -> int:
+            keys: OperatorKeys, out: TextIO, operator=None, runner: type[Runner] = Runner) -> int:
     if cfg.link == "cm5":
         print(f"link: CM-5/CM-510 on {port} at {cfg.baud} baud; entering pass-through, which needs the controller "
               f"in manage mode ({cm5.MANAGE_MODE_STEPS}); only a power cycle leaves pass-through", file=out, flush=True)
     with DynamixelBus(port, cfg.baud, latency_ms=_latency_ms(cfg), link=cfg.link,
                       probe_ids=(description.servo_ids[0], description.ir_sensor_id)) as bus:
-        return Runner(cfg, description, Robot(bus, description), agent, log, keys, out, operator).run()
+        return runner(cfg, description, Robot(bus, description), agent, log, keys, out, operator).run()
 
