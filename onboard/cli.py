@@ -8,6 +8,11 @@ from pathlib import Path
 from onboard.actions import METHODS
 
 DEFAULT_LOG_DIR = Path("logs")
+EXIT_CODES = ("exit codes: 0 done (also [q] quit); 1 stopped by the emergency key; 2 bad input (an option, a file: "
+              "one line names it and the fix); 3 device or run fault (no robot, a dead bus, an overheated or jammed "
+              "servo: torque is off, --resume LOG continues); 130 interrupted by Ctrl-C or SIGTERM (torque off, "
+              "every complete episode kept)")
+EXIT_CODES_OTHERS = "exit codes: 0 done; 2 bad input; 3 device fault (bench --robot); 130 interrupted by Ctrl-C"
 
 
 def _demo_toy(args: argparse.Namespace) -> int:
@@ -20,17 +25,17 @@ def _run(args: argparse.Namespace) -> int:
     from onboard.robot.description import DescriptionError
     from onboard.robot.protocol import PortError
     from onboard.robot.robot import MissingDevices
-    from onboard.runtime.run import RunConfig, RunError, run
+    from onboard.runtime.run import RunConfig, RunError, resumed_config, run
     from onboard.runtime.virtual import SimulatorMissing
 
-    config = RunConfig(robot=args.robot, port=args.port, link=args.link, baud=args.baud, method=args.method, bf=args.bf,
-                       episodes=args.episodes, max_episode_seconds=args.max_episode_seconds, seed=args.seed,
-                       log_dir=str(args.log_dir), auto_start=args.auto_start, resume=args.resume, clock=args.clock,
-                       max_temperature=args.max_temperature, max_overloads_in_row=args.max_overloads,
-                       state_source=args.state,
-                       wall_distance=args.wall_distance)
+    options = dict(robot=args.robot, port=args.port, link=args.link, baud=args.baud, method=args.method, bf=args.bf,
+                   episodes=args.episodes, max_episode_seconds=args.max_episode_seconds, seed=args.seed,
+                   log_dir=args.log_dir and str(args.log_dir), auto_start=args.auto_start, clock=args.clock,
+                   max_temperature=args.max_temperature, max_overloads_in_row=args.max_overloads,
+                   state_source=args.state, wall_distance=args.wall_distance)
+    given = {key: value for key, value in options.items() if value is not None}  # the rest: RunConfig's defaults
     try:
-        return run(config)
+        return run(resumed_config(args.resume, given) if args.resume else RunConfig(**given))
     except KeyboardInterrupt:
         print("\nonboard run: interrupted; torque is off, the log keeps every complete episode (--resume LOG "
               "continues)", file=sys.stderr)
@@ -45,10 +50,27 @@ def _run(args: argparse.Namespace) -> int:
 
 def _bench(args: argparse.Namespace) -> int:
     from onboard import bench
+    from onboard.robot.description import DescriptionError
+    from onboard.robot.protocol import CommError, PortError, ServoError
+    from onboard.robot.robot import MissingDevices
+    from onboard.runtime.virtual import SimulatorMissing
 
-    if args.robot:
+    if not args.robot:
+        names = [problem.name for problem in bench.problems()]
+        unknown = [name for name in args.config or () if name not in names]
+        if unknown:
+            print(f"onboard bench: --config {unknown[0]}: no such problem; use one of {', '.join(names)}",
+                  file=sys.stderr)
+            return 2
+        return bench.main(args.json, args.quick, args.config)
+    try:
         return bench.robot_main(args.port, args.robot_description, args.json, args.link)
-    return bench.main(args.json, args.quick, args.config)
+    except (DescriptionError, SimulatorMissing) as exc:
+        print(f"onboard bench: {exc}", file=sys.stderr)
+        return 2
+    except (MissingDevices, PortError, CommError, ServoError) as exc:
+        print(f"onboard bench: {exc}", file=sys.stderr)
+        return 3
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -60,7 +82,7 @@ def build_parser() -> argparse.ArgumentParser:
                "  onboard run --auto-start --episodes 3\n"
                "  onboard demo-toy --method dcob --episodes 300 --seed 0\n"
                "  onboard bench --json\n"
-               "  onboard bench --robot --port /dev/ttyUSB0",
+               "  onboard bench --robot --port /dev/ttyUSB0\n\n" + EXIT_CODES,
     )
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
@@ -70,6 +92,7 @@ def build_parser() -> argparse.ArgumentParser:
         description="Learn the toy maze of onboard.toy: a point robot under position control must reach a goal "
                     "behind a wall. Prints progress every 25 episodes and writes a msgpack run log "
                     "(header, per-action and per-episode records, final checkpoint).",
+        epilog=EXIT_CODES_OTHERS,
     )
     demo.add_argument("--method", choices=METHODS, default="dcob", help="action space (default: dcob)")
     demo.add_argument("--episodes", type=int, default=300, help="number of episodes (default: 300)")
@@ -95,14 +118,14 @@ def build_parser() -> argparse.ArgumentParser:
                "  onboard run --auto-start --episodes 3                     # the virtual King Spider\n"
                "  onboard run --port /dev/ttyUSB0 --robot king-spider --method dcob\n"
                "  onboard run --port /dev/ttyUSB0 --link cm5               # through a CM-5 in manage mode\n"
-               "  onboard run --port /dev/ttyUSB0 --resume logs/king-spider-dcob-seed0-....msgpack",
+               "  onboard run --port /dev/ttyUSB0 --resume logs/king-spider-dcob-seed0-....msgpack\n\n" + EXIT_CODES,
     )
     run.add_argument("--port", help="serial port of the USB2Dynamixel/U2D2, or of the CM-5's cable with --link cm5 "
                                     "(or any Protocol 1.0 device path); default: start the virtual robot")
-    run.add_argument("--robot", default="king-spider",
+    run.add_argument("--robot", default=None,
                      help="king-spider, dinosaur, sim (the virtual King Spider) or a robot description .toml "
                           "(default: king-spider)")
-    run.add_argument("--link", choices=("direct", "cm5"), default="direct",
+    run.add_argument("--link", choices=("direct", "cm5"), default=None,
                      help="direct: a USB2Dynamixel/U2D2 on the AX bus; cm5: the kit's CM-5/CM-510 on its serial "
                           "cable, switched to pass-through (toss) mode at start. Put the controller in manage mode "
                           "first (switch it on, press MODE until the MANAGE LED lights, press START); only a power "
@@ -110,30 +133,35 @@ def build_parser() -> argparse.ArgumentParser:
                           "virtual robot (default: direct)")
     run.add_argument("--baud", type=int,
                      help="port speed in bps (default: 1000000 direct, 57600 with --link cm5)")
-    run.add_argument("--method", choices=METHODS, default="dcob", help="action space (default: dcob)")
+    run.add_argument("--method", choices=METHODS, default=None, help="action space (default: dcob)")
     run.add_argument("--bf", help="BF-set file (default: SkyAI's 3^5 grid at {-1.7, 0, 1.7} rad, sigma 0.5)")
-    run.add_argument("--episodes", type=int, default=1, help="episodes in the run, resumed ones included (default: 1)")
-    run.add_argument("--max-episode-seconds", type=float, default=50.0, help="episode time limit (default: 50)")
-    run.add_argument("--seed", type=int, default=0, help="seed of the agent (default: 0)")
-    run.add_argument("--log-dir", type=Path, default=DEFAULT_LOG_DIR, help="where the run log goes (default: logs/)")
+    run.add_argument("--episodes", type=int, default=None, help="episodes in the run, resumed ones included (default: 1)")
+    run.add_argument("--max-episode-seconds", type=float, default=None, help="episode time limit (default: 50)")
+    run.add_argument("--seed", type=int, default=None, help="seed of the agent (default: 0)")
+    run.add_argument("--log-dir", type=Path, default=None, help="where the run log goes (default: logs/)")
     run.add_argument("--auto-start", action="store_true",
                      help="start every episode without the start key (scripted and test runs)")
-    run.add_argument("--resume", metavar="LOG", help="continue the run of this log from its last checkpoint")
-    run.add_argument("--clock", choices=("lockstep", "realtime"), default="lockstep",
+    run.add_argument("--resume", metavar="LOG",
+                     help="continue the run of this log from its last checkpoint (a run killed at any moment loses "
+                          "at most the episode in progress). The robot, --method, --bf, --seed, "
+                          "--max-episode-seconds, --state and --wall-distance are the log's: leave them out, or give "
+                          "the log's values (another is refused); --episodes defaults to the log's; the other "
+                          "options only steer the run and are as given now")
+    run.add_argument("--clock", choices=("lockstep", "realtime"), default=None,
                      help="the virtual robot's clock: lockstep runs as fast as the machine allows (default), "
                           "realtime as a real robot; ignored with --port")
-    run.add_argument("--wall-distance", type=float, default=0.4,
+    run.add_argument("--wall-distance", type=float, default=None,
                      help="the virtual robot's start: metres from the AX-S1 to the wall; before each episode the "
                           "virtual operator carries the robot back there, and it presses 'touched the wall' when the "
                           "robot does and 'fell' when it has turned over (or 'abort', for a description without a fall "
                           "penalty); ignored with --port (default: 0.4)")
-    run.add_argument("--max-temperature", type=int, default=65,
+    run.add_argument("--max-temperature", type=int, default=None,
                      help="a servo at this temperature (°C) pauses learning and relaxes the robot (default: 65)")
-    run.add_argument("--max-overloads", type=int, default=3,
+    run.add_argument("--max-overloads", type=int, default=None,
                      help="a servo overload (a jammed leg: the servo switches its torque off) ends the episode and its "
                           "torque limit is restored before the next one; this many episodes in a row that overload "
                           "before their first action is done stop the run (default: 3)")
-    run.add_argument("--state", choices=("measured", "commanded"), default="measured",
+    run.add_argument("--state", choices=("measured", "commanded"), default=None,
                      help="state x from the measured joint angles (default) or from the last commanded ones")
     run.set_defaults(func=_run)
 
@@ -143,6 +171,7 @@ def build_parser() -> argparse.ArgumentParser:
         description="Measure decide + Q(λ) update latency (p50/p99) of the numba core and of the dense numpy "
                     "reference in the same run, on problems of the size of the King Spider and the humanoid "
                     "conditions. Read the speed-up ratios: absolute times vary on shared machines.",
+        epilog=EXIT_CODES_OTHERS,
     )
     bench.add_argument("--json", action="store_true", help="print one JSON object instead of a table")
     bench.add_argument("--quick", action="store_true", help="short runs (a smoke test; figures are rough)")
@@ -163,10 +192,16 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    if getattr(args, "episodes", 1) < 1:
-        print("onboard: --episodes must be at least 1", file=sys.stderr)
-        return 2
-    return args.func(args)
+    for option, least in (("episodes", 1), ("seed", 0)):
+        value = getattr(args, option, None)
+        if value is not None and value < least:
+            print(f"onboard {args.command}: --{option} {value}: give at least {least}", file=sys.stderr)
+            return 2
+    try:
+        return args.func(args)
+    except KeyboardInterrupt:  # `onboard run` says more itself
+        print(f"onboard {args.command}: interrupted", file=sys.stderr)
+        return 130
 
 
 if __name__ == "__main__":

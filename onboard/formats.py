@@ -265,10 +265,12 @@ class LogWriter:
     cut off, then a ``{"type": "resume", "truncated_bytes": n}`` record is written; the
     original header is kept and the ``header`` argument is ignored. A log with garbage in
     the middle is not resumed (that would discard data): ``FormatError``. On a missing or
-    empty file, ``resume=True`` behaves like ``resume=False``.
+    empty file, ``resume=True`` behaves like ``resume=False``. A new log appears at ``path``
+    all at once, with its header and ``first_records`` (``(type, fields)`` pairs) on disk.
     """
 
-    def __init__(self, path: str | os.PathLike, header: dict | None = None, *, resume: bool = False):
+    def __init__(self, path: str | os.PathLike, header: dict | None = None, *, resume: bool = False,
+                 first_records: Iterable[tuple[str, dict]] = ()):
         self.path = Path(path)
         self._file = None
         exists = self.path.exists() and self.path.stat().st_size > 0
@@ -292,11 +294,16 @@ class LogWriter:
         if reserved:
             raise ValueError(f"header keys {sorted(reserved)} are reserved by the log format")
         record = {"type": "header", "format": LOG_FORMAT, "version": LOG_VERSION, **header}
-        data = pack(record)  # fail before creating the file
+        data = pack(record) + b"".join(pack({"type": kind, **fields}) for kind, fields in first_records)
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        self._file = open(self.path, "wb")
+        # Written aside, synced, then renamed: the log appears with its header and first records
+        # or not at all, whatever moment a kill -9 comes (a run's first record is its resumable checkpoint).
+        partial = self.path.with_name(self.path.name + ".partial")
+        self._file = open(partial, "wb")
         self._file.write(data)
         self._file.flush()
+        os.fsync(self._file.fileno())
+        os.replace(partial, self.path)
 
     @property
     def closed(self) -> bool:

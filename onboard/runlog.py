@@ -27,8 +27,10 @@ def package_versions() -> dict[str, str]:
     return versions
 
 
-def open_run_log(log_dir: Path, name: str, agent: Agent, **extra: Any) -> LogWriter:
-    """A new log ``<log_dir>/<name>-<UTC time>.msgpack`` whose header describes ``agent``."""
+def open_run_log(log_dir: Path, name: str, agent: Agent, *, checkpoint: bool = False, **extra: Any) -> LogWriter:
+    """A new log ``<log_dir>/<name>-<UTC time>.msgpack`` whose header describes ``agent``;
+    with ``checkpoint``, the fresh agent's checkpoint is its first record, so the log can be
+    resumed from the moment it exists."""
     stamp = time.strftime("%Y%m%dT%H%M%SZ", time.gmtime())
     path = Path(log_dir) / f"{name}-{stamp}.msgpack"
     serial = 1
@@ -45,4 +47,5 @@ def open_run_log(log_dir: Path, name: str, agent: Agent, **extra: Any) -> LogWri
         "started_utc": stamp,
         **extra,
     }
-    return LogWriter(path, header)
+    first = [("checkpoint", {"episode": agent.episode, "agent": agent.state_dict()})] if checkpoint else []
+    return LogWriter(path, header, first_records=first)

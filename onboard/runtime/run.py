@@ -47,6 +47,8 @@ from onboard.runtime.loop import DeadlineClock, TickTimes
 from onboard.runtime.reward import CrawlReward
 
 EXIT_OK, EXIT_STOPPED, EXIT_FAULT = 0, 1, 3
+MAX_BAUD = 4_500_000  # above any USB-serial adapter's top speed
+MIN_TEMPERATURE, MAX_TEMPERATURE = 40, 80  # °C: the --max-temperature a servo can reach and still run
 OVERHEATING_BIT, OVERLOAD_BIT = 4, 32  # Protocol 1.0 status error bits
 TERMINAL_ENDS = ("wall", "fell")
 
@@ -102,14 +104,6 @@ def agent_config(cfg: RunConfig, description: RobotDescription) -> AgentConfig:
                        state_names=description.dof_names, seed=cfg.seed)
 
 
-def _last_checkpoint(path: Path) -> dict:
-    contents = formats.read_log(path)
-    checkpoints = [r for r in contents.records if r["type"] == "checkpoint"]
-    if not checkpoints:
-        raise RunError(f"{path}: this log holds no checkpoint to resume from; start a new run instead")
-    return checkpoints[-1]["agent"]
-
-
 class Runner:
     def __init__(self, cfg: RunConfig, description: RobotDescription, robot: Robot, agent: Agent,
                  log: formats.LogWriter, keys: OperatorKeys, out: TextIO, operator=None) -> None:
@@ -124,6 +118,7 @@ class Runner:
         self.overloaded = False  # the last episode ended by a servo overload
         self.stuck_in_row = 0  # episodes in a row that a servo overload ended before their first action was done
         self.live = out.isatty() if hasattr(out, "isatty") else False
+        self.log_kept = bool(cfg.resume)  # a new log is removed unless it gets an episode
 
     def say(self, text: str) -> None:
         print(text, file=self.out, flush=True)
@@ -179,7 +174,10 @@ class Runner:
         self.say(f"fault: {exc}")
         self.log.write("fault", episode=self.agent.episode, error=type(exc).__name__, message=str(exc))
         self.checkpoint()
-        self.say(f"torque is off; fix the cause, then continue with `onboard run --resume {self.log.path}`")
+        if self.log_kept:
+            self.say(f"torque is off; fix the cause, then continue with `onboard run --resume {self.log.path}`")
+        else:
+            self.say("torque is off; fix the cause, then run the same command again (no episode ran)")
 
     def checkpoint(self) -> None:
         self.log.write("checkpoint", episode=self.agent.episode, agent=self.agent.state_dict())
@@ -275,6 +273,7 @@ class Runner:
         self.log.write("episode", index=agent.episode - 1, ret=ret, steps=actions + 1, duration=t, end_reason=end,
                        fault=fault, alpha=alpha, tau=tau, ir_start=ir_start, bus_errors=bus_errors, timing=summary,
                        temperatures=dict(self.temperatures))
+        self.log_kept = True
         self.checkpoint()
         self.say(f"\repisode {agent.episode - 1}: return {ret:7.3f}, {actions + 1} actions, {t:5.1f} s, "
                  f"ended by {end}{': ' + fault if fault else ''}; loop free "
@@ -377,53 +376,168 @@ def _interrupt(signum, frame) -> None:
     raise KeyboardInterrupt(f"signal {signum}")
 
 
+# Options that define what is learned. ``--resume`` takes them from the log and refuses one
+# given with another value: the checkpoint's learner was made for them. The others only steer
+# the run (episodes, port, link, keys, clock, safety limits) and may change.
+LEARNING_OPTIONS = {"robot": "--robot", "method": "--method", "bf": "--bf", "seed": "--seed",
+                    "max_episode_seconds": "--max-episode-seconds", "state_source": "--state",
+                    "wall_distance": "--wall-distance", "return_floor": "the return floor",
+                    "fall_penalty": "the fall penalty"}
+
+
+def check_options(cfg: RunConfig) -> None:
+    """RunError naming the first option that cannot be run, and what would work."""
+    finite = math.isfinite
+    if cfg.state_source not in ("measured", "commanded"):
+        raise RunError(f"--state {cfg.state_source}: use measured or commanded")
+    if not (finite(cfg.wall_distance) and 0 < cfg.wall_distance < 10):
+        raise RunError(f"--wall-distance {cfg.wall_distance}: the virtual robot starts 0–10 m from the wall")
+    if cfg.link not in LINK_BAUDS:
+        raise RunError(f"--link {cfg.link}: use {' or '.join(LINK_BAUDS)}")
+    if cfg.baud is not None and not 0 < cfg.baud <= MAX_BAUD:
+        raise RunError(f"--baud {cfg.baud}: give the port speed in bps, 1–{MAX_BAUD} (1000000 for a "
+                       f"USB2Dynamixel/U2D2, 57600 through a CM-5), or leave it out for the link's own")
+    if not (finite(cfg.max_episode_seconds) and cfg.max_episode_seconds > 0):
+        raise RunError(f"--max-episode-seconds {cfg.max_episode_seconds}: give the episode time limit in seconds, "
+                       "more than 0 (the paper's is 50)")
+    if cfg.episodes < 1:
+        raise RunError(f"--episodes {cfg.episodes}: a run has at least 1 episode")
+    if cfg.seed < 0:
+        raise RunError(f"--seed {cfg.seed}: seeds are integers from 0")
+    if not MIN_TEMPERATURE <= cfg.max_temperature <= MAX_TEMPERATURE:
+        raise RunError(f"--max-temperature {cfg.max_temperature}: give {MIN_TEMPERATURE}–{MAX_TEMPERATURE} °C (the "
+                       "AX-12 shuts itself down at 70 °C; 65 leaves room to cool)")
+    if cfg.max_overloads_in_row < 1:
+        raise RunError(f"--max-overloads {cfg.max_overloads_in_row}: give at least 1 (episodes in a row that an "
+                       "overload ends before their first action; 3 by default)")
+    if not (finite(cfg.pose_seconds) and cfg.pose_seconds > 0):
+        raise RunError(f"pose seconds {cfg.pose_seconds}: the move to the initial pose takes more than 0 s")
+    if cfg.bf is not None and not Path(cfg.bf).is_file():
+        raise RunError(f"--bf {cfg.bf}: no such file; give a BF-set file (`offline alloc` writes one), or leave --bf "
+                       "out for SkyAI's grid")
+    if cfg.port is not None and cfg.port.startswith("/") and not Path(cfg.port).exists():
+        raise RunError(f"--port {cfg.port}: no such device; plug in the USB2Dynamixel/U2D2 (or the CM-5's cable) "
+                       "and give its path (ls /dev/ttyUSB* /dev/serial/by-id/), or leave --port out for the "
+                       "virtual robot")
+
+
+def robot_description(robot: str) -> RobotDescription:
+    """The description ``--robot`` names: ``sim`` is the virtual King Spider."""
+    return load_description("king-spider" if robot == "sim" else robot)
+
+
+def log_header(cfg: RunConfig, description: RobotDescription) -> dict:
+    """What a run log's header says about the run, beside the learner (see :func:`open_run_log`)."""
+    return dict(task="crawl", robot=description.name, robot_source=description.source,
+                run_config=dataclasses.asdict(cfg), episodes=cfg.episodes)
+
+
+def run_header(path: Path) -> dict:
+    """The header of an ``onboard run`` log (RunError for any other file)."""
+    header = formats.read_log(path).header
+    if header.get("task") != "crawl" or not isinstance(header.get("run_config"), dict):
+        raise RunError(f"--resume {path}: not a log of `onboard run` (its header has no run configuration); "
+                       "resume a log with the command that wrote it")
+    return header
+
+
+def resumed_config(log: str, given: dict) -> RunConfig:
+    """The configuration of ``--resume LOG``: the log's learning options and episode count,
+    then the options ``given`` now (a learning one given with another value is refused by
+    :func:`check_resume` when the run starts); the other options are as given or their defaults."""
+    logged = run_header(Path(log))["run_config"]
+    kept = {key: logged[key] for key in (*LEARNING_OPTIONS, "episodes") if key in logged}
+    return RunConfig(**{**kept, **given, "resume": log})
+
+
+def check_resume(cfg: RunConfig, header: dict) -> None:
+    """RunError naming the first learning option of ``cfg`` that is not the log's."""
+    logged = header["run_config"]
+    for key, option in LEARNING_OPTIONS.items():
+        now, then = getattr(cfg, key), logged.get(key, getattr(RunConfig, key))
+        if key == "robot":  # the same robot by another name (sim, a copy of its file) is the same robot
+            same = robot_description(now).name == header["robot"]
+        elif key == "bf":
+            same = now == then or (now is not None and then is not None
+                                   and BFSet.load(now).digest == header["bfset_digest"])
+        else:
+            same = now == then
+        if not same:
+            raise RunError(f"{option} {now}: {cfg.resume} was learned with {option} {then}, and its learner "
+                           f"cannot go on with another; resume with {option} {then} (or leave it out), or "
+                           "start a new run")
+
+
+def open_learner_log(cfg: RunConfig, description: RobotDescription) -> tuple[Agent, formats.LogWriter]:
+    """The learner and its log: a resumed log's last checkpoint, or a fresh learner in a new
+    log whose first record is its checkpoint (a kill at any moment leaves a log to resume)."""
+    if cfg.resume:
+        path = Path(cfg.resume)
+        check_resume(cfg, run_header(path))
+        checkpoints = [r for r in formats.read_log(path).records if r["type"] == "checkpoint"]
+        if not checkpoints:
+            raise RunError(f"{path}: this log holds no checkpoint to resume from; start a new run instead")
+        agent = Agent.from_state_dict(checkpoints[-1]["agent"], source=cfg.resume)
+        if agent.in_episode:
+            agent.abort_episode()
+        return agent, formats.LogWriter(path, resume=True)
+    bfset = BFSet.load(cfg.bf) if cfg.bf else default_bfset(description)
+    agent = Agent(agent_config(cfg, description), bfset)
+    log = open_run_log(Path(cfg.log_dir), f"{description.name}-{cfg.method}-seed{cfg.seed}", agent, checkpoint=True,
+                       **log_header(cfg, description))
+    return agent, log
+
+
+def _discard_if_no_episode(log: formats.LogWriter, out: TextIO) -> None:
+    """A new log that never got an episode (the run failed or stopped in its set-up) is removed:
+    it holds nothing a new run would not start from."""
+    if not any(r["type"] == "episode" for r in formats.read_log(log.path).records):
+        log.path.unlink()
+        print(f"no episode ran: {log.path} removed", file=out, flush=True)
+
+
 def run(cfg: RunConfig, out: TextIO = sys.stderr) -> int:
     """Set up (description, BF set, agent, log, port or virtual robot) and run.
 
     SIGTERM is turned into KeyboardInterrupt, so a stopped run takes the same way out as
     Ctrl-C: torque off, log closed; only the episode in progress is lost.
     """
-    if cfg.state_source not in ("measured", "commanded"):
-        raise RunError(f"state source {cfg.state_source!r}: use measured or commanded")
-    if not 0 < cfg.wall_distance < 10:
-        raise RunError(f"wall distance {cfg.wall_distance} m: the virtual robot starts 0–10 m from the wall")
-    if cfg.link not in LINK_BAUDS:
-        raise RunError(f"link {cfg.link!r}: use {' or '.join(LINK_BAUDS)}")
+    check_options(cfg)
     cfg = dataclasses.replace(cfg, baud=cfg.baud or LINK_BAUDS[cfg.link])  # the log records the speed used
-    signal.signal(signal.SIGTERM, _interrupt)
-    robot_name = "king-spider" if cfg.robot == "sim" else cfg.robot
-    description = load_description(robot_name)
+    description = robot_description(cfg.robot)
     if not cfg.auto_start and not sys.stdin.isatty():
         raise RunError("standard input is not a terminal, so the start key cannot be read: pass --auto-start")
-    if cfg.resume:
-        agent = Agent.from_state_dict(_last_checkpoint(Path(cfg.resume)), source=cfg.resume)
-        if agent.in_episode:
-            agent.abort_episode()
-        log = formats.LogWriter(cfg.resume, resume=True)
-    else:
-        bfset = BFSet.load(cfg.bf) if cfg.bf else default_bfset(description)
-        agent = Agent(agent_config(cfg, description), bfset)
-        log = open_run_log(Path(cfg.log_dir), f"{description.name}-{cfg.method}-seed{cfg.seed}", agent,
-                           task="crawl", robot=description.name, robot_source=description.source,
-                           run_config=dataclasses.asdict(cfg), episodes=cfg.episodes)
+    signal.signal(signal.SIGTERM, _interrupt)
+    agent, log = open_learner_log(cfg, description)
     print(f"log: {log.path}", file=out, flush=True)
-    with log, OperatorKeys(out=out) as keys:
-        if cfg.port is not None:
-            return _run_on(cfg.port, cfg, description, agent, log, keys, out)
-        from onboard.runtime.virtual import VirtualOperator, VirtualRobotProcess
+    try:
+        with log, OperatorKeys(out=out) as keys:
+            if cfg.port is not None:
+                return _run_on(cfg.port, cfg, description, agent, log, keys, out)
+            return _run_virtual(cfg, description, agent, log, keys, out)
+    finally:
+        if not cfg.resume:
+            _discard_if_no_episode(log, out)
 
-        virtual = VirtualRobotProcess(description.name, clock=cfg.clock, control_period=description.control_period,
-                                      wall_distance=cfg.wall_distance, seed=cfg.seed,
-                                      controller="cm5" if cfg.link == "cm5" else None)
-        with virtual as port:
-            behind = ", behind a virtual CM-5" if cfg.link == "cm5" else ""
-            print(f"virtual {description.name} on {port} ({cfg.clock} clock{behind})", file=out, flush=True)
-            if virtual.ir_calibration:  # the virtual sensor comes calibrated, as a user's would be
-                c = virtual.ir_calibration
-                description = dataclasses.replace(description, ir_calibration=IRCalibration(
-                    c["model"], float(c["a"]), float(c["b"]), c["unit"]))
-            operator = VirtualOperator(virtual, presses_fell=description.operator_reports_falls)
-            return _run_on(port, cfg, description, agent, log, keys, out, operator)
+
+def _run_virtual(cfg: RunConfig, description: RobotDescription, agent: Agent, log: formats.LogWriter,
+                 keys: OperatorKeys, out: TextIO) -> int:
+    """Start the virtual robot of ``description`` (``sim bioloid``) and run on it."""
+    from onboard.runtime.virtual import VirtualOperator, VirtualRobotProcess
+
+    robot = description.name if description.source.startswith("shipped") else str(Path(description.source).resolve())
+    virtual = VirtualRobotProcess(robot, clock=cfg.clock, control_period=description.control_period,
+                                  wall_distance=cfg.wall_distance, seed=cfg.seed,
+                                  controller="cm5" if cfg.link == "cm5" else None)
+    with virtual as port:
+        behind = ", behind a virtual CM-5" if cfg.link == "cm5" else ""
+        print(f"virtual {description.name} on {port} ({cfg.clock} clock{behind})", file=out, flush=True)
+        if virtual.ir_calibration:  # the virtual sensor comes calibrated, as a user's would be
+            c = virtual.ir_calibration
+            description = dataclasses.replace(description, ir_calibration=IRCalibration(
+                c["model"], float(c["a"]), float(c["b"]), c["unit"]))
+        operator = VirtualOperator(virtual, presses_fell=description.operator_reports_falls)
+        return _run_on(port, cfg, description, agent, log, keys, out, operator)
 
 
 def _latency_ms(cfg: RunConfig) -> float:
