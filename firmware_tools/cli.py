@@ -22,6 +22,7 @@ import math
 import os
 import statistics
 import sys
+import textwrap
 import time
 from pathlib import Path
 
@@ -617,6 +618,47 @@ def _baud(text: str) -> float:
     return value
 
 
+def _finite_positive(v: float) -> bool:
+    return math.isfinite(v) and v > 0
+
+
+# Numeric options every command checks before it opens the port:
+# (attribute, option, accepted?, what to give instead). A command without the option skips its rule.
+OPTION_RULES = (
+    ("baud", "--baud", _finite_positive, "a rate in bps, e.g. 1000000 (57600 through a CM-5)"),
+    ("current_baud", "--current-baud", _finite_positive, "the rate the device runs at now in bps, e.g. 1000000"),
+    ("latency_ms", "--latency-ms", lambda v: math.isfinite(v) and 0 < v <= 1000, "0–1000 ms (16 by default)"),
+    ("scan_latency_ms", "--scan-latency-ms", lambda v: math.isfinite(v) and 0 < v <= 1000, "0–1000 ms"),
+    ("passes", "--passes", lambda v: v >= 1, "at least 1 sweep"),
+    ("deg", "--deg", math.isfinite, "an angle in degrees, −150..150"),
+    ("timeout", "--timeout", _finite_positive, "seconds, more than 0"),
+    ("tolerance", "--tolerance", lambda v: 0 <= v <= 1023, "raw units 0..1023"),
+    ("margin", "--margin", lambda v: 0 <= v <= 255, "a compliance margin 0..255 (1 by default)"),
+    ("slope", "--slope", lambda v: 1 <= v <= 254, "a compliance slope 1..254 (32 by default)"),
+    ("torque_limit", "--torque-limit", lambda v: 0 <= v <= 1023, "0..1023 (1023: full torque)"),
+    ("reads", "--reads", lambda v: v >= 1, "at least 1 read"),
+    ("max_rtt_ms", "--max-rtt-ms", _finite_positive, "milliseconds, more than 0"),
+    ("cycles", "--cycles", lambda v: v >= 1, "at least 1"),
+    ("amplitude_deg", "--amplitude-deg", lambda v: math.isfinite(v) and 0 < v <= 150, "degrees, 0–150 (10 by "
+                                                                                        "default)"),
+    ("interval", "--interval", lambda v: math.isfinite(v) and v >= 0, "seconds, 0 or more"),
+)
+
+
+def check_options(args) -> None:
+    """UsageError naming the first numeric option out of range, and what to give."""
+    for attribute, option, accepted, give in OPTION_RULES:
+        value = getattr(args, attribute, None)
+        if value is not None and not accepted(value):
+            raise UsageError(f"{option} {value:g}: give {give}")
+
+
+EXIT_CODES = ("exit codes: 0 done; 1 a check found problems, or the user declined; 2 bad input (an option, an ID, "
+              "a field, a file: one line names it and the fix); 3 device error (port missing or busy, a device "
+              "that does not answer or refuses a write); 130 interrupted by Ctrl-C or SIGTERM (torque is "
+              "switched off first)")
+
+
 def build_parser() -> argparse.ArgumentParser:
     common = argparse.ArgumentParser(add_help=False)
     common.add_argument("--port", default=DEFAULT_PORT,
@@ -641,8 +683,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     parser = argparse.ArgumentParser(
         prog="firmware-tools",
-        description="Bench-side tools for the Bioloid's AX-12 servos and AX-S1 sensor (Dynamixel Protocol 1.0). "
-                    "Exit codes: 0 ok, 1 problems found or declined, 2 bad input, 3 device error.")
+        description="Bench-side tools for the Bioloid's AX-12 servos and AX-S1 sensor (Dynamixel Protocol 1.0).",
+        epilog=EXIT_CODES)
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
     p = sub.add_parser("scan", parents=[with_baud], help="find every device on the bus",
@@ -755,6 +797,9 @@ def build_parser() -> argparse.ArgumentParser:
 
     identify.add_parser(sub, with_baud)
     ircal.add_parser(sub, with_baud)
+    exit_codes = textwrap.fill(EXIT_CODES, 79)  # filled here for the commands whose epilog is laid out by hand
+    for command in sub.choices.values():
+        command.epilog = f"{command.epilog}\n\n{exit_codes}" if command.epilog else exit_codes
     return parser
 
 
@@ -772,9 +817,10 @@ def main(argv: list[str] | None = None) -> int:
         args = parser.parse_args(argv)
     except SystemExit as exc:
         return int(exc.code or 0)
-    link_defaults(args)
     out = Out(args.json)
     try:
+        check_options(args)
+        link_defaults(args)
         return args.func(args, out)
     except Refused as exc:
         print(f"firmware-tools {args.command}: {exc}", file=sys.stderr)

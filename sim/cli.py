@@ -4,6 +4,8 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import math
+import os
 import sys
 
 from sim import conditions
@@ -26,17 +28,43 @@ def _table2(args: argparse.Namespace) -> int:
     return 0
 
 
+def _bioloid_option_problem(args: argparse.Namespace) -> str | None:
+    """What is wrong with ``sim bioloid``'s options (the option and the fix), or None."""
+    from sim.bioloid.robots import kit_name
+
+    try:
+        kit_name(args.robot)
+    except ValueError as exc:
+        return f"--robot {exc}"  # the message begins with the file or name
+    if not (math.isfinite(args.control_period) and 0 < args.control_period <= 10):
+        return f"--control-period {args.control_period}: give the seconds of physics per tick, 0–10 (0.1 for 10 Hz)"
+    if not (math.isfinite(args.wall_distance) and 0 < args.wall_distance < 10):
+        return f"--wall-distance {args.wall_distance}: give 0–10 m between the IR sensor and the wall"
+    if args.seed < 0:
+        return f"--seed {args.seed}: seeds are integers from 0"
+    if args.link_dir is not None and not os.path.isdir(args.link_dir):
+        return f"--link-dir {args.link_dir}: no such directory; create it, or leave --link-dir out"
+    return None
+
+
 def _bioloid(args: argparse.Namespace) -> int:
     from sim.bioloid.console import serve
     from sim.bioloid.faults import Faults
 
+    problem = _bioloid_option_problem(args)
     try:
         faults = Faults.from_spec(args.faults) if args.faults else Faults()
     except ValueError as exc:
-        print(f"sim bioloid: --faults: {exc}", file=sys.stderr)
+        problem = problem or f"--faults {args.faults}: {exc}"
+    if problem:
+        print(f"sim bioloid: {problem}", file=sys.stderr)
         return 2
-    return serve(args.robot, args.clock, args.control_period, args.wall_distance, faults, args.seed, args.link_dir,
-                 controller=args.controller)
+    try:
+        return serve(args.robot, args.clock, args.control_period, args.wall_distance, faults, args.seed,
+                     args.link_dir, controller=args.controller)
+    except OSError as exc:  # no pseudo-terminal, an unwritable link directory
+        print(f"sim bioloid: the virtual robot could not start: {exc}", file=sys.stderr)
+        return 3
 
 
 def _bench(args: argparse.Namespace) -> int:
@@ -109,10 +137,15 @@ def build_parser() -> argparse.ArgumentParser:
         formatter_class=argparse.RawDescriptionHelpFormatter,
         epilog="examples:\n  sim bioloid --robot king-spider --clock realtime\n"
                "  sim bioloid --clock lockstep --faults drop=0.05,silent=13\n"
-               "  sim bioloid --controller cm5        # open the printed path with --link cm5 (57600 baud)",
+               "  sim bioloid --controller cm5        # open the printed path with --link cm5 (57600 baud)\n"
+               "  sim bioloid --robot my_robot.toml   # a robot description with a kit's servo and IR IDs\n\n"
+               "exit codes: 0 stopped by quit, Ctrl-C or SIGTERM (Ctrl-C is how it is meant to stop); 2 bad "
+               "input (one line names the option and the fix); 3 the virtual robot could not start",
     )
-    bioloid.add_argument("--robot", choices=("king-spider", "dinosaur"), default="king-spider",
-                         help="which robot (default: king-spider)")
+    bioloid.add_argument("--robot", default="king-spider",
+                         help="king-spider, dinosaur, or a robot description .toml (a copy of "
+                              "onboard/robot/king_spider.toml, a user's own) with one kit's servo and IR sensor IDs: "
+                              "that kit is simulated (default: king-spider)")
     bioloid.add_argument("--clock", choices=("realtime", "lockstep"), default="realtime",
                          help="realtime: physics follows the wall clock; lockstep: one control period per sync "
                               "write (default: realtime)")

@@ -415,10 +415,15 @@ def check_options(cfg: RunConfig) -> None:
     if cfg.bf is not None and not Path(cfg.bf).is_file():
         raise RunError(f"--bf {cfg.bf}: no such file; give a BF-set file (`offline alloc` writes one), or leave --bf "
                        "out for SkyAI's grid")
-    if cfg.port is not None and cfg.port.startswith("/") and not Path(cfg.port).exists():
-        raise RunError(f"--port {cfg.port}: no such device; plug in the USB2Dynamixel/U2D2 (or the CM-5's cable) "
-                       "and give its path (ls /dev/ttyUSB* /dev/serial/by-id/), or leave --port out for the "
-                       "virtual robot")
+
+
+def check_port_exists(port: str | None) -> None:
+    """PortError (a device fault, exit 3, as in firmware-tools) for a device path that is not there,
+    before anything is written."""
+    if port is not None and port.startswith("/") and not Path(port).exists():
+        raise PortError(f"--port {port}: no such device; plug in the USB2Dynamixel/U2D2 (or the CM-5's cable) "
+                        "and give its path (ls /dev/ttyUSB* /dev/serial/by-id/), or leave --port out for the "
+                        "virtual robot")
 
 
 def robot_description(robot: str) -> RobotDescription:
@@ -503,6 +508,7 @@ def run(cfg: RunConfig, out: TextIO = sys.stderr) -> int:
     Ctrl-C: torque off, log closed; only the episode in progress is lost.
     """
     check_options(cfg)
+    check_port_exists(cfg.port)
     cfg = dataclasses.replace(cfg, baud=cfg.baud or LINK_BAUDS[cfg.link])  # the log records the speed used
     description = robot_description(cfg.robot)
     if not cfg.auto_start and not sys.stdin.isatty():

@@ -500,6 +500,26 @@ _CACHE: dict[str, RobotModel] = {}
 ROBOTS = tuple(_BUILDERS)
 
 
+def kit_name(robot: str) -> str:
+    """The kit that ``robot`` names: ``king-spider``, ``dinosaur``, or a robot description file
+    (one of ``onboard/robot/*.toml``, a renamed copy, a user's own) whose servo IDs and IR sensor
+    ID are one kit's. The virtual robot simulates the kits' bodies, whatever a description calls
+    them; ValueError (naming the file) for a file that is neither kit."""
+    key = robot.replace("_", "-").lower()
+    if key in _BUILDERS:
+        return key
+    from onboard.robot.description import load_description  # only for a file: the kit names need no onboard
+
+    description = load_description(robot)  # DescriptionError (a ValueError) names the file and the fix
+    for name in _BUILDERS:
+        model = get_robot(name)
+        if set(model.servo_ids) == set(description.servo_ids) and model.sensor_id == description.ir_sensor_id:
+            return name
+    raise ValueError(f"{robot}: its servo IDs {sorted(description.servo_ids)} and IR sensor ID "
+                     f"{description.ir_sensor_id} are not those of a kit the virtual robot simulates "
+                     f"({', '.join(_BUILDERS)}); give one of those names, or a description with a kit's IDs")
+
+
 def get_robot(name: str) -> RobotModel:
     """The description of ``king-spider`` or ``dinosaur`` (``_`` accepted for ``-``)."""
     key = name.replace("_", "-").lower()

@@ -32,10 +32,10 @@ from typing import Callable
 from sim.bioloid.bus import EmulatedBus
 from sim.bioloid.cm5 import VirtualCM5
 from sim.bioloid.faults import Faults
+from sim.bioloid.robots import kit_name
 from sim.bioloid.world import BioloidWorld
 
 CLOCKS = ("realtime", "lockstep")
-ROBOTS = ("king-spider", "dinosaur")
 CONTROLLERS = ("cm5", "cm5-manage-only")
 _REALTIME_CHUNK = 0.01  # s of simulated time per physics call in realtime mode
 
@@ -47,8 +47,7 @@ class VirtualBioloid:
                  wall_distance: float = 0.4, faults: Faults | None = None, seed: int = 0,
                  link_dir: str | Path | None = None, controller: str | None = None,
                  on_event: Callable[[str], None] | None = None) -> None:
-        if robot not in ROBOTS:
-            raise ValueError(f"robot: {robot!r}; choose one of {', '.join(ROBOTS)}")
+        robot = kit_name(robot)  # a description file stands for the kit it describes
         if clock not in CLOCKS:
             raise ValueError(f"clock: {clock!r}; choose one of {', '.join(CLOCKS)}")
         if controller not in (None, *CONTROLLERS):
