@@ -22,6 +22,7 @@ It also stops when the process that started it dies (``onboard run`` killed with
 from __future__ import annotations
 
 import json
+import math
 import os
 import signal
 import sys
@@ -30,6 +31,29 @@ import threading
 from sim.bioloid.faults import Faults
 from sim.bioloid.robots import IR_CALIBRATION
 from sim.bioloid.server import VirtualBioloid
+
+
+USAGE = ("use unplug, plug, faults SPEC|none, overheat ID on|off, overload ID on|off, place DISTANCE_M, carry, "
+         "status or quit")
+
+
+def _servo_id(robot: VirtualBioloid, text: str) -> int:
+    """The ID of one of the robot's AX-12s (the AX-S1 neither heats nor overloads)."""
+    ids = robot.world.robot.servo_ids
+    if not text.isdigit() or int(text) not in ids:
+        raise ValueError(f"{text} is not an AX-12 of the virtual {robot.robot}; its servos are IDs "
+                         f"{ids[0]}–{ids[-1]}")
+    return int(text)
+
+
+def _distance(text: str) -> float:
+    try:
+        distance = float(text)
+    except ValueError:
+        distance = math.nan
+    if not 0 < distance < 10:  # False for nan
+        raise ValueError(f"place {text}: give the distance from the AX-S1 to the wall in metres, 0–10")
+    return distance
 
 
 def _apply(robot: VirtualBioloid, line: str) -> str | None:
@@ -50,10 +74,10 @@ def _apply(robot: VirtualBioloid, line: str) -> str | None:
         return f"faults: {robot.faults}"
     if command in ("overheat", "overload") and len(args) == 2 and args[1] in ("on", "off"):
         inject = robot.world.inject_overheat if command == "overheat" else robot.world.inject_overload
-        inject(int(args[0]), args[1] == "on")
+        inject(_servo_id(robot, args[0]), args[1] == "on")
         return f"{command} {args[0]} {args[1]}"
     if command == "place" and len(args) == 1:
-        robot.world.set_wall_distance(float(args[0]))
+        robot.world.set_wall_distance(_distance(args[0]))
         return f"wall distance {robot.world.distance_to_wall():.3f} m"
     if command == "carry" and not args:
         robot.carry_to_start()
@@ -61,8 +85,7 @@ def _apply(robot: VirtualBioloid, line: str) -> str | None:
         return None
     if command == "status":
         return f"t = {robot.world.sim_time:.2f} s, wall distance {robot.world.distance_to_wall():.3f} m, faults {robot.faults}"
-    raise ValueError(f"unknown command {line.strip()!r}; use unplug, plug, faults SPEC|none, "
-                     "overheat ID on|off, overload ID on|off, place DISTANCE_M, carry, status or quit")
+    raise ValueError(f"unknown command {line.strip()!r}; {USAGE}")
 
 
 _stdout_lock = threading.Lock()
@@ -93,8 +116,10 @@ def serve(robot_name: str, clock: str, control_period: float, wall_distance: flo
                     return
                 try:
                     reply = _apply(robot, line)
-                except ValueError as exc:
+                except ValueError as exc:  # a bad command: it says what to type
                     reply = f"error: {exc}"
+                except Exception as exc:  # anything else must not end this thread: it is the one that reads quit
+                    reply = f"error: {line.strip()!r} failed: {type(exc).__name__}: {exc}"
                 if reply:
                     print(reply, file=sys.stderr, flush=True)
 
