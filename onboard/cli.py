@@ -35,7 +35,7 @@ def _run(args: argparse.Namespace) -> int:
                    state_source=args.state, wall_distance=args.wall_distance)
     given = {key: value for key, value in options.items() if value is not None}  # the rest: RunConfig's defaults
     try:
-        return run(resumed_config(args.resume, given) if args.resume else RunConfig(**given))
+        return run(resumed_config(args.resume, given) if args.resume else RunConfig(**given), out=sys.stderr)
     except KeyboardInterrupt:
         print("\nonboard run: interrupted; torque is off, the log keeps every complete episode (--resume LOG "
               "continues)", file=sys.stderr)

@@ -513,8 +513,8 @@ def run(cfg: RunConfig, out: TextIO = sys.stderr) -> int:
     description = robot_description(cfg.robot)
     if not cfg.auto_start and not sys.stdin.isatty():
         raise RunError("standard input is not a terminal, so the start key cannot be read: pass --auto-start")
-    signal.signal(signal.SIGTERM, _interrupt)
     agent, log = open_learner_log(cfg, description)
+    signal.signal(signal.SIGTERM, _interrupt)  # from here a stopped run takes the way out that keeps its log
     print(f"log: {log.path}", file=out, flush=True)
     try:
         with log, OperatorKeys(out=out) as keys:

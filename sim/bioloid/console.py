@@ -83,7 +83,7 @@ def _apply(robot: VirtualBioloid, line: str) -> str | None:
         robot.carry_to_start()
         _emit("carried")
         return None
-    if command == "status":
+    if command == "status" and not args:
         return f"t = {robot.world.sim_time:.2f} s, wall distance {robot.world.distance_to_wall():.3f} m, faults {robot.faults}"
     raise ValueError(f"unknown command {line.strip()!r}; {USAGE}")
 

@@ -3,6 +3,9 @@ from __future__ import annotations
 
 import io
 import time
+from pathlib import Path
+
+import pytest
 
 from firmware_tools import fields as F
 from firmware_tools.cli import latency_timer_check, main
@@ -249,3 +252,52 @@ def test_latency_timer_check(tmp_path):
     (d / "latency_timer").unlink()  # not an FTDI: wrong for a U2D2, common on a CM-5's cable
     assert latency_timer_check(str(port), sysfs=tmp_path)["status"] == "warn"
     assert latency_timer_check(str(port), sysfs=tmp_path, link="cm5")["status"] == "n/a"
+
+
+# ---------------------------------------------------------------------------------- issue 15
+BAD_OPTIONS = [
+    (["scan", "--baud", "0"], "--baud 0"), (["scan", "--baud", "nan"], "--baud nan"),
+    (["scan", "--passes", "0"], "--passes 0"), (["scan", "--latency-ms", "-1"], "--latency-ms -1"),
+    (["scan", "--scan-latency-ms", "0"], "--scan-latency-ms 0"),
+    (["set-baud", "--id", "1", "--baud", "57600", "--current-baud", "0"], "--current-baud 0"),
+    (["move", "--id", "1", "--deg", "nan"], "--deg nan"), (["move", "--id", "1", "--deg", "0", "--timeout", "0"],
+                                                         "--timeout 0"),
+    (["move", "--id", "1", "--deg", "0", "--tolerance", "-1"], "--tolerance -1"),
+    (["setup", "--margin", "300"], "--margin 300"), (["setup", "--slope", "0"], "--slope 0"),
+    (["setup", "--torque-limit", "2000"], "--torque-limit 2000"),
+    (["doctor", "--reads", "0"], "--reads 0"), (["doctor", "--cycles", "0"], "--cycles 0"),
+    (["doctor", "--max-rtt-ms", "-3"], "--max-rtt-ms -3"),
+    (["identify", "--amplitude-deg", "0"], "--amplitude-deg 0"), (["identify", "--cycles", "0"], "--cycles 0"),
+    (["ir-calibrate", "--interval", "-1"], "--interval -1"),
+]
+
+
+@pytest.mark.parametrize("argv, named", BAD_OPTIONS, ids=[" ".join(a) for a, _ in BAD_OPTIONS])
+def test_each_bad_option_is_refused_in_one_line_before_the_port_is_opened(capsys, argv, named):
+    assert main([*argv, "--port", "/dev/ttyNOPE0"]) == 2  # a port that is not there: the option is checked first
+    lines = capsys.readouterr().err.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith(f"firmware-tools {argv[0]}: error: {named}: give"), lines
+
+
+def test_every_firmware_tools_help_states_the_exit_codes():
+    from firmware_tools.cli import build_parser
+
+    parser = build_parser()
+    for name, sub in {"firmware-tools": parser, **parser._subparsers._group_actions[0].choices}.items():
+        text = " ".join(sub.format_help().split())
+        assert "exit codes: 0 done; 1 a check found problems" in text and "2 bad input" in text, name
+        assert "3 device error" in text and "130 interrupted by Ctrl-C" in text, name
+
+
+def test_a_renamed_copy_of_the_king_spider_sets_up_the_robot_as_the_original_would(cli, vb, tmp_path, no_torque):
+    shipped = Path(__file__).resolve().parents[2] / "onboard" / "robot" / "king_spider.toml"
+    copy = tmp_path / "my_robot.toml"
+    copy.write_text(shipped.read_text().replace('name = "king-spider"', 'name = "my-robot"'))
+    _unset(vb)
+    code, out, _ = cli("setup", "--robot", str(copy), "--yes", json_out=True)
+    assert code == 0 and out["robot"] == "my-robot" and out["changes"] and out["verified"]
+    code, out, _ = cli("setup", "--robot", "king-spider", "--yes", json_out=True)
+    assert code == 0 and out["changes"] == []  # the copy set exactly what the original asks for
+    code, checks, _ = cli("doctor", "--robot", str(copy), json_out=True)
+    assert {c["check"]: c for c in checks}["devices"]["status"] == "ok"
+    assert no_torque()

@@ -7,12 +7,15 @@ import signal
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import dynamixel_sdk as sdk
 import pybullet as p
 import pytest
 
+from sim.bioloid.robots import kit_name
 from sim.bioloid.server import VirtualBioloid
+from sim.cli import main as sim_main
 
 ADDR_TORQUE_ENABLE, ADDR_GOAL, ADDR_PRESENT = 24, 30, 36
 
@@ -155,3 +158,73 @@ def test_a_turn_over_is_reported_once_until_the_robot_is_carried_back():
         robot.carry_to_start()
         robot.tick(3)
         assert not robot.world.turned_over() and events.count("over") == 1
+
+
+# ---------------------------------------------------------------------------------- issue 15
+SHIPPED_DESCRIPTIONS = Path(__file__).resolve().parents[2] / "onboard" / "robot"
+
+
+def _renamed_copy(tmp_path, kit: str, new_name: str) -> Path:
+    text = (SHIPPED_DESCRIPTIONS / f"{kit.replace('-', '_')}.toml").read_text()
+    copy = tmp_path / f"{new_name}.toml"
+    copy.write_text(text.replace(f'name = "{kit}"', f'name = "{new_name}"'))
+    return copy
+
+
+def test_a_renamed_description_stands_for_the_kit_it_describes(tmp_path):
+    spider, dino = _renamed_copy(tmp_path, "king-spider", "my-robot"), _renamed_copy(tmp_path, "dinosaur", "rex")
+    assert (kit_name(str(spider)), kit_name(str(dino)), kit_name("king_spider")) == ("king-spider", "dinosaur",
+                                                                                      "king-spider")
+    with VirtualBioloid(str(spider), clock="lockstep") as robot:  # the real path: world, bus, tables
+        assert robot.robot == "king-spider" and sorted(robot.world.tables) == [*range(1, 19), 100]
+    other = tmp_path / "other.toml"
+    other.write_text(spider.read_text().replace("{ id = 18,", "{ id = 42,"))
+    with pytest.raises(ValueError, match=f"{other}: its servo IDs .* not those of a kit"):
+        kit_name(str(other))
+
+
+BAD_BIOLOID_OPTIONS = [(["--robot", "nonsense"], "--robot nonsense"), (["--control-period", "0"], "--control-period 0"),
+                       (["--control-period", "nan"], "--control-period nan"),
+                       (["--wall-distance", "-1"], "--wall-distance -1"), (["--seed", "-2"], "--seed -2"),
+                       (["--link-dir", "/no/such/dir"], "--link-dir /no/such/dir"),
+                       (["--faults", "drop=2"], "--faults drop=2")]
+
+
+@pytest.mark.parametrize("argv, named", BAD_BIOLOID_OPTIONS, ids=[" ".join(a) for a, _ in BAD_BIOLOID_OPTIONS])
+def test_sim_bioloid_refuses_each_bad_option_in_one_line(capsys, argv, named):
+    assert sim_main(["bioloid", *argv]) == 2
+    lines = capsys.readouterr().err.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith(f"sim bioloid: {named}"), lines
+
+
+def test_sim_bioloid_help_states_the_exit_codes():
+    from sim.cli import build_parser
+
+    bioloid = build_parser()._subparsers._group_actions[0].choices["bioloid"]
+    text = " ".join(bioloid.format_help().split())
+    assert "exit codes: 0 stopped by quit, Ctrl-C or SIGTERM" in text and "2 bad input" in text
+
+
+BAD_COMMANDS = ["overheat 100 on", "overload 100 off", "overheat x on", "overheat 19 on", "overheat 3 maybe",
+                "place -1", "place nan", "place far", "faults drop=5", "faults", "carry now", "bogus", "status now"]
+
+
+def test_the_console_answers_every_bad_command_with_an_error_line_and_quit_still_works(tmp_path):
+    proc = subprocess.Popen([sys.executable, "-m", "sim.cli", "bioloid", "--clock", "lockstep", "--link-dir",
+                             str(tmp_path)], stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True)
+    try:
+        assert proc.stdout.readline().strip() == str(tmp_path / "ttyDXL")
+        # after every bad command a good one: its answer shows the command thread lived on
+        script = "".join(f"{bad}\noverheat 3 off\n" for bad in BAD_COMMANDS) + "status\nquit\n"
+        _, err = proc.communicate(script, timeout=60)  # quit ends the process by itself
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert proc.returncode == 0
+    assert "Traceback" not in err
+    errors = [line for line in err.splitlines() if line.startswith("error: ")]
+    assert len(errors) == len(BAD_COMMANDS), errors
+    assert "100 is not an AX-12 of the virtual king-spider" in errors[0]
+    assert err.count("overheat 3 off") == len(BAD_COMMANDS) and "t = " in err

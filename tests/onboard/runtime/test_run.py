@@ -280,7 +280,7 @@ class Session:
             return end_episode(reward, x, terminal, seconds)
 
         self.agent.end_episode = recording_end_episode
-        self.log = formats.LogWriter(log_path, None if resume else {"test": "in-process"}, resume=resume)
+        self.log = formats.LogWriter(log_path, None if resume else run.log_header(cfg, self.description), resume=resume)
         self.keys = OperatorKeys(self.slave, self.out).__enter__()
         assert self.keys.enabled  # a pty is a terminal: keys are on
         self.runner = run.Runner(cfg, self.description, self.robot, self.agent, self.log, self.keys, self.out)
@@ -669,7 +669,7 @@ def test_unplugged_cable_ends_the_episode_as_fault_and_resume_continues(vb, tmp_
     previous = signal.getsignal(signal.SIGTERM)
     try:  # the real resume path; with a port the loop is paced at 10 Hz, so keep it short
         rc = run.run(run.RunConfig(resume=str(path), port=vb.port, auto_start=True, episodes=2,
-                                   max_episode_seconds=1.0, pose_seconds=0.3, latency_ms=50), out=io.StringIO())
+                                   max_episode_seconds=3.0, pose_seconds=0.3, latency_ms=50), out=io.StringIO())
     finally:
         signal.signal(signal.SIGTERM, previous)
     assert rc == run.EXIT_OK
@@ -836,7 +836,7 @@ def test_without_auto_start_and_no_terminal_it_asks_for_auto_start(tmp_path, pro
 
 def test_resume_of_a_log_without_checkpoints_is_refused_clearly(tmp_path, processes):
     path = tmp_path / "empty.msgpack"
-    with formats.LogWriter(path, {"robot": "king-spider"}) as log:
+    with formats.LogWriter(path, run.log_header(run.RunConfig(), load_description("king-spider"))) as log:
         log.write("action", episode=0, R=0.0, ir=[1, 2])
     size = path.stat().st_size
     proc = _onboard(tmp_path, "--resume", str(path), "--auto-start", "--log-dir", str(tmp_path / "logs"))
