@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import argparse
 import sys
+import textwrap
 from pathlib import Path
 
 from onboard.actions import METHODS
@@ -82,7 +83,7 @@ def build_parser() -> argparse.ArgumentParser:
                "  onboard run --auto-start --episodes 3\n"
                "  onboard demo-toy --method dcob --episodes 300 --seed 0\n"
                "  onboard bench --json\n"
-               "  onboard bench --robot --port /dev/ttyUSB0\n\n" + EXIT_CODES,
+               "  onboard bench --robot --port /dev/ttyUSB0\n\n" + textwrap.fill(EXIT_CODES, 79),
     )
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
@@ -118,14 +119,16 @@ def build_parser() -> argparse.ArgumentParser:
                "  onboard run --auto-start --episodes 3                     # the virtual King Spider\n"
                "  onboard run --port /dev/ttyUSB0 --robot king-spider --method dcob\n"
                "  onboard run --port /dev/ttyUSB0 --link cm5               # through a CM-5 in manage mode\n"
-               "  onboard run --port /dev/ttyUSB0 --resume logs/king-spider-dcob-seed0-....msgpack\n\n" + EXIT_CODES,
+               "  onboard run --port /dev/ttyUSB0 --resume logs/king-spider-dcob-seed0-....msgpack\n\n"
+               + textwrap.fill(EXIT_CODES, 79),
     )
     run.add_argument("--port", help="serial port of the USB2Dynamixel/U2D2, or of the CM-5's cable with --link cm5 "
                                     "(or any Protocol 1.0 device path); default: start the virtual robot")
-    run.add_argument("--robot", default=None,
-                     help="king-spider, dinosaur, sim (the virtual King Spider) or a robot description .toml "
-                          "(default: king-spider)")
-    run.add_argument("--link", choices=("direct", "cm5"), default=None,
+    run.add_argument("--robot",
+                     help="king-spider, dinosaur, sim (the virtual King Spider) or a robot description .toml; "
+                          "without --port, the virtual robot is the kit whose servo and IR sensor IDs the file has "
+                          "(a copy of onboard/robot/king_spider.toml is the King Spider) (default: king-spider)")
+    run.add_argument("--link", choices=("direct", "cm5"),
                      help="direct: a USB2Dynamixel/U2D2 on the AX bus; cm5: the kit's CM-5/CM-510 on its serial "
                           "cable, switched to pass-through (toss) mode at start. Put the controller in manage mode "
                           "first (switch it on, press MODE until the MANAGE LED lights, press START); only a power "
@@ -133,12 +136,13 @@ def build_parser() -> argparse.ArgumentParser:
                           "virtual robot (default: direct)")
     run.add_argument("--baud", type=int,
                      help="port speed in bps (default: 1000000 direct, 57600 with --link cm5)")
-    run.add_argument("--method", choices=METHODS, default=None, help="action space (default: dcob)")
+    run.add_argument("--method", choices=METHODS, help="action space (default: dcob)")
     run.add_argument("--bf", help="BF-set file (default: SkyAI's 3^5 grid at {-1.7, 0, 1.7} rad, sigma 0.5)")
-    run.add_argument("--episodes", type=int, default=None, help="episodes in the run, resumed ones included (default: 1)")
-    run.add_argument("--max-episode-seconds", type=float, default=None, help="episode time limit (default: 50)")
-    run.add_argument("--seed", type=int, default=None, help="seed of the agent (default: 0)")
-    run.add_argument("--log-dir", type=Path, default=None, help="where the run log goes (default: logs/)")
+    run.add_argument("--episodes", type=int,
+                     help="episodes in the run, resumed ones included (default: 1; with --resume, the log's)")
+    run.add_argument("--max-episode-seconds", type=float, help="episode time limit (default: 50)")
+    run.add_argument("--seed", type=int, help="seed of the agent (default: 0)")
+    run.add_argument("--log-dir", type=Path, help="where the run log goes (default: logs/)")
     run.add_argument("--auto-start", action="store_true",
                      help="start every episode without the start key (scripted and test runs)")
     run.add_argument("--resume", metavar="LOG",
@@ -147,21 +151,21 @@ def build_parser() -> argparse.ArgumentParser:
                           "--max-episode-seconds, --state and --wall-distance are the log's: leave them out, or give "
                           "the log's values (another is refused); --episodes defaults to the log's; the other "
                           "options only steer the run and are as given now")
-    run.add_argument("--clock", choices=("lockstep", "realtime"), default=None,
+    run.add_argument("--clock", choices=("lockstep", "realtime"),
                      help="the virtual robot's clock: lockstep runs as fast as the machine allows (default), "
                           "realtime as a real robot; ignored with --port")
-    run.add_argument("--wall-distance", type=float, default=None,
+    run.add_argument("--wall-distance", type=float,
                      help="the virtual robot's start: metres from the AX-S1 to the wall; before each episode the "
                           "virtual operator carries the robot back there, and it presses 'touched the wall' when the "
                           "robot does and 'fell' when it has turned over (or 'abort', for a description without a fall "
                           "penalty); ignored with --port (default: 0.4)")
-    run.add_argument("--max-temperature", type=int, default=None,
+    run.add_argument("--max-temperature", type=int,
                      help="a servo at this temperature (°C) pauses learning and relaxes the robot (default: 65)")
-    run.add_argument("--max-overloads", type=int, default=None,
+    run.add_argument("--max-overloads", type=int,
                      help="a servo overload (a jammed leg: the servo switches its torque off) ends the episode and its "
                           "torque limit is restored before the next one; this many episodes in a row that overload "
                           "before their first action is done stop the run (default: 3)")
-    run.add_argument("--state", choices=("measured", "commanded"), default=None,
+    run.add_argument("--state", choices=("measured", "commanded"),
                      help="state x from the measured joint angles (default) or from the last commanded ones")
     run.set_defaults(func=_run)
 

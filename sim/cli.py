@@ -139,8 +139,8 @@ def build_parser() -> argparse.ArgumentParser:
                "  sim bioloid --clock lockstep --faults drop=0.05,silent=13\n"
                "  sim bioloid --controller cm5        # open the printed path with --link cm5 (57600 baud)\n"
                "  sim bioloid --robot my_robot.toml   # a robot description with a kit's servo and IR IDs\n\n"
-               "exit codes: 0 stopped by quit, Ctrl-C or SIGTERM (Ctrl-C is how it is meant to stop); 2 bad "
-               "input (one line names the option and the fix); 3 the virtual robot could not start",
+               "exit codes: 0 stopped by quit, Ctrl-C or SIGTERM (Ctrl-C is how it is meant to stop);\n"
+               "2 bad input (one line names the option and the fix); 3 the virtual robot could not start",
     )
     bioloid.add_argument("--robot", default="king-spider",
                          help="king-spider, dinosaur, or a robot description .toml (a copy of "

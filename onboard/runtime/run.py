@@ -20,6 +20,12 @@ servo temperature) happens after the tick's work, in the idle rest of the period
 when half of it is still ahead, so that a slow link (a CM-5 at 57 600 baud: ≈ 20 ms of reads
 and 11 ms of sync write a tick) never delays the next tick. Before arming, a paced run times
 the tick's bus work and warns when it leaves less than 30 % of the period free.
+
+The log appears with the fresh learner's checkpoint as its first record, and gets another
+after every episode, so a run killed at any moment (``kill -9`` included) loses at most the
+episode in progress; a new log that never got an episode is removed when the run ends.
+``--resume`` takes the learning options (:data:`LEARNING_OPTIONS`) from the log and refuses
+one given with another value.
 """
 from __future__ import annotations
 
@@ -48,7 +54,7 @@ from onboard.runtime.reward import CrawlReward
 
 EXIT_OK, EXIT_STOPPED, EXIT_FAULT = 0, 1, 3
 MAX_BAUD = 4_500_000  # above any USB-serial adapter's top speed
-MIN_TEMPERATURE, MAX_TEMPERATURE = 40, 80  # °C: the --max-temperature a servo can reach and still run
+MIN_TEMPERATURE, MAX_TEMPERATURE = 40, 80  # °C, what --max-temperature accepts (an AX-12 shuts down at 70 by default)
 OVERHEATING_BIT, OVERLOAD_BIT = 4, 32  # Protocol 1.0 status error bits
 TERMINAL_ENDS = ("wall", "fell")
 

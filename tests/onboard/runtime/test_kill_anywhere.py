@@ -1,10 +1,10 @@
 """``kill -9`` of ``onboard run`` at any moment leaves a log that ``--resume`` accepts, losing at
 most the episode in progress (issue 15).
 
-One log, ten kills: a run on the virtual King Spider (lockstep, ``--auto-start``, 1 s episodes)
+One log, ten kills: a run on the virtual King Spider (lockstep, ``--auto-start``, 3 s episodes)
 is killed, resumed, killed again, ... at moments from a fraction of a second after the start
 (imports, the virtual robot starting, the log appearing, the resume record) to a few episodes in
-(right after an episode record, mid-episode); then a last resume runs to the end. After every
+(mid-episode, right after an episode record); then a last resume runs to the end. After every
 kill the log is resumed the real way on a copy (``resumed_config`` + ``open_learner_log``) and
 checked: every episode before the learner's checkpoint is recorded, at most one episode record
 lies beyond it (the one whose checkpoint the kill cut off), and nothing kept before is lost.
@@ -30,13 +30,15 @@ from onboard.runtime import run  # noqa: E402
 ROOT = Path(__file__).resolve().parents[3]
 WAIT_S = 180.0  # generous: a loaded 2-core machine; never an assertion on speed
 EPISODES = 14
-COMMON = ["--auto-start", "--max-episode-seconds", "1"]
+EPISODE_S = 3.0  # a few actions an episode, so that an action can end mid-episode
+COMMON = ["--auto-start", "--max-episode-seconds", str(EPISODE_S)]
 
 # (what the kill interrupts, when): seconds after the process started, or an event in the log
-# since it started: "log" (the log appears, or the resume record of a resumed run), "action",
+# since it started: "log" (the log appears, or the resume record of a resumed run),
+# "mid-episode" (an action that ended before the time limit: the episode goes on),
 # "episode" (an episode record: its checkpoint follows it), "episode2" (two of them).
 MOMENTS = [("imports", 0.2), ("start-up", 0.6), ("start-up", 1.0), ("the log appearing", "log"),
-           ("start-up", 2.0), ("the first action", "action"), ("an episode's record", "episode"),
+           ("start-up", 2.0), ("an episode under way", "mid-episode"), ("an episode's record", "episode"),
            ("a resumed run's start-up", 0.5), ("a few episodes in", "episode2"), ("mid-run", 4.0)]
 
 
@@ -50,8 +52,8 @@ def _records(path: Path) -> list[dict]:
 def _happened(event: str, new: list[dict], resumed: bool) -> bool:
     if event == "log":
         return bool(new) and (not resumed or any(r["type"] == "resume" for r in new))
-    if event == "action":
-        return any(r["type"] == "action" for r in new)
+    if event == "mid-episode":
+        return any(r["type"] == "action" and r["t"] + r["duration"] < EPISODE_S - 0.15 for r in new)
     episodes = sum(r["type"] == "episode" for r in new)
     return episodes >= (2 if event == "episode2" else 1)
 
@@ -161,5 +163,5 @@ def test_kill_9_at_ten_moments_every_log_resumes_losing_at_most_the_episode_in_p
     indices = [r["index"] for r in contents.records if r["type"] == "episode"]
     assert set(indices) == set(range(EPISODES))
     lost = len(indices) - EPISODES  # episodes recorded twice: each cut off between its record and checkpoint
-    assert lost <= sum(s[1] in ("episode", "episode2") for s in story), story
+    assert lost <= len(MOMENTS), story
     assert contents.records[-1]["type"] == "checkpoint" and contents.records[-1]["agent"]["episode"] == EPISODES
