@@ -19,7 +19,12 @@ EXIT_CODES_OTHERS = "exit codes: 0 done; 2 bad input; 3 device fault (bench --ro
 def _demo_toy(args: argparse.Namespace) -> int:
     from onboard.demo import run_toy_demo
 
-    return run_toy_demo(args.method, args.episodes, args.seed, args.log_dir, args.backend, quiet=args.quiet)
+    try:
+        return run_toy_demo(args.method, args.episodes, args.seed, args.log_dir, args.backend, quiet=args.quiet)
+    except OSError as exc:
+        print(f"onboard demo-toy: --log-dir {args.log_dir}: cannot write a log there ({exc.strerror}); give a folder "
+              "you can write to", file=sys.stderr)
+        return 2
 
 
 def _run(args: argparse.Namespace) -> int:

@@ -494,8 +494,12 @@ def open_learner_log(cfg: RunConfig, description: RobotDescription) -> tuple[Age
         return agent, formats.LogWriter(path, resume=True)
     bfset = BFSet.load(cfg.bf) if cfg.bf else default_bfset(description)
     agent = Agent(agent_config(cfg, description), bfset)
-    log = open_run_log(Path(cfg.log_dir), f"{description.name}-{cfg.method}-seed{cfg.seed}", agent, checkpoint=True,
-                       **log_header(cfg, description))
+    try:
+        log = open_run_log(Path(cfg.log_dir), f"{description.name}-{cfg.method}-seed{cfg.seed}", agent,
+                           checkpoint=True, **log_header(cfg, description))
+    except OSError as exc:
+        raise RunError(f"--log-dir {cfg.log_dir}: cannot write a log there ({exc.strerror}); give a folder you can "
+                       "write to") from None
     return agent, log
 
 

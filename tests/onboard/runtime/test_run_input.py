@@ -131,13 +131,14 @@ BAD_OPTIONS = [
     (["--wall-distance", "nan"], "--wall-distance nan"),
     (["--bf", "no-such.bfset"], "--bf no-such.bfset"),
     (["--robot", "nonsense"], "nonsense"),
+    (["--log-dir", "/proc/no-logs-here"], "--log-dir /proc/no-logs-here"),
 ]
 
 
 @pytest.mark.parametrize("argv, named", BAD_OPTIONS, ids=[" ".join(a) for a, _ in BAD_OPTIONS])
 def test_each_bad_option_is_refused_in_one_line_before_a_log_exists(tmp_path, capsys, argv, named):
     logs = tmp_path / "logs"
-    assert main(["run", "--auto-start", "--log-dir", str(logs), *argv]) == 2
+    assert main(["run", "--auto-start", "--log-dir", str(logs), *argv]) == 2  # a later --log-dir wins
     assert named in _refusal(capsys)
     assert not logs.exists()
 
@@ -161,6 +162,7 @@ def test_a_run_that_fails_before_its_first_episode_leaves_no_log(tmp_path, capsy
 
 @pytest.mark.parametrize("argv, named", [(["demo-toy", "--episodes", "0"], "--episodes 0"),
                                          (["demo-toy", "--seed", "-3"], "--seed -3"),
+                                         (["demo-toy", "--log-dir", "/proc/no-logs-here"], "--log-dir /proc/no-logs"),
                                          (["bench", "--config", "nonsense"], "--config nonsense")])
 def test_the_other_commands_refuse_bad_options_in_one_line(capsys, argv, named):
     assert main(argv) == 2
