@@ -474,9 +474,9 @@ def check_resume(cfg: RunConfig, header: dict) -> None:
         else:
             same = now == then
         if not same:
-            raise RunError(f"{option} {now}: {cfg.resume} was learned with {option} {then}, and its learner "
-                           f"cannot go on with another; resume with {option} {then} (or leave it out), or "
-                           "start a new run")
+            learned = f"without {option}" if then is None else f"with {option} {then}"
+            raise RunError(f"{option} {now}: {cfg.resume} was learned {learned}, and its learner cannot go on "
+                           f"with another; resume {learned} (or leave {option} out), or start a new run")
 
 
 def open_learner_log(cfg: RunConfig, description: RobotDescription) -> tuple[Agent, formats.LogWriter]:

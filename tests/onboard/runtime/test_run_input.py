@@ -74,10 +74,10 @@ MISMATCHES = [
     ("--robot", "dinosaur", "king-spider"),
     ("--method", "grid3", "dcob"),
     ("--seed", "1", "0"),
-    ("--max-episode-seconds", "7", "50"),
+    ("--max-episode-seconds", "7", "50.0"),
     ("--state", "commanded", "measured"),
     ("--wall-distance", "0.6", "0.4"),
-    ("--bf", None, "None"),  # another BF set file
+    ("--bf", None, None),  # a BF set file, where the log's learner has SkyAI's grid
 ]
 
 
@@ -88,7 +88,8 @@ def test_resume_refuses_each_learning_option_given_with_another_value(tmp_path, 
     value = value or _other_bfset(tmp_path)
     assert main(["run", "--resume", path, "--auto-start", option, value]) == 2
     line = _refusal(capsys)
-    assert line.startswith(f"onboard run: {option} {value}") and f"with {option} {logged}" in line
+    learned = f"without {option}" if logged is None else f"with {option} {logged}"
+    assert line.startswith(f"onboard run: {option} {value}: {path} was learned {learned}"), line
     assert len(open(path, "rb").read()) == size  # nothing appended
 
 
