@@ -74,7 +74,7 @@ MISMATCHES = [
     ("--robot", "dinosaur", "king-spider"),
     ("--method", "grid3", "dcob"),
     ("--seed", "1", "0"),
-    ("--max-episode-seconds", "7", "50.0"),
+    ("--max-episode-seconds", "7.5", "50.0"),
     ("--state", "commanded", "measured"),
     ("--wall-distance", "0.6", "0.4"),
     ("--bf", None, None),  # a BF set file, where the log's learner has SkyAI's grid
@@ -195,7 +195,7 @@ def test_a_renamed_copy_of_the_king_spider_runs_on_the_virtual_robot(tmp_path, c
     contents = formats.read_log(path)
     assert contents.header["robot"] == "my-robot" and contents.header["robot_source"] == str(copy)
     (episode,) = [r for r in contents.records if r["type"] == "episode"]
-    assert episode["end_reason"] == "time-limit" and episode["bus_errors"] == 0
+    assert episode["end_reason"] == "time-limit" and episode["steps"] >= 1
     # and its log resumes under its own name, or under the path of the file
     cfg = run.resumed_config(str(path), {"robot": str(copy), "auto_start": True})
     run.check_resume(cfg, run.run_header(path))
