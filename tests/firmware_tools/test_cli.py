@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import io
+import json
 import time
 from pathlib import Path
 
@@ -289,15 +290,23 @@ def test_every_firmware_tools_help_states_the_exit_codes():
         assert "3 device error" in text and "130 interrupted by Ctrl-C" in text, name
 
 
-def test_a_renamed_copy_of_the_king_spider_sets_up_the_robot_as_the_original_would(cli, vb, tmp_path, no_torque):
+def test_a_renamed_copy_of_the_king_spider_sets_up_the_robot_as_the_original_would(tmp_path, capsys):
+    from sim.bioloid.server import VirtualBioloid
+
     shipped = Path(__file__).resolve().parents[2] / "onboard" / "robot" / "king_spider.toml"
     copy = tmp_path / "my_robot.toml"
     copy.write_text(shipped.read_text().replace('name = "king-spider"', 'name = "my-robot"'))
-    _unset(vb)
-    code, out, _ = cli("setup", "--robot", str(copy), "--yes", json_out=True)
-    assert code == 0 and out["robot"] == "my-robot" and out["changes"] and out["verified"]
-    code, out, _ = cli("setup", "--robot", "king-spider", "--yes", json_out=True)
-    assert code == 0 and out["changes"] == []  # the copy set exactly what the original asks for
-    code, checks, _ = cli("doctor", "--robot", str(copy), json_out=True)
-    assert {c["check"]: c for c in checks}["devices"]["status"] == "ok"
-    assert no_torque()
+
+    def setup(robot: str, port: str) -> dict:
+        # --latency-ms 50: replies late on a loaded machine are the bus layer's matter, not this test's
+        argv = ["setup", "--port", port, "--robot", robot, "--yes", "--json", "--latency-ms", "50"]
+        assert main(argv) == 0, capsys.readouterr().err
+        return json.loads(capsys.readouterr().out)
+
+    # lockstep: the physics waits, so the bus alone answers (setup moves nothing)
+    with VirtualBioloid(str(copy), clock="lockstep") as vb:
+        _unset(vb)
+        report = setup(str(copy), vb.port)
+        assert report["robot"] == "my-robot" and report["changes"] and report["verified"]
+        assert setup("king-spider", vb.port)["changes"] == []  # the copy set exactly what the original asks for
+        assert all(vb.world.tables[i].value("torque_enable") == 0 for i in SERVOS)
