@@ -65,6 +65,8 @@ def _bioloid(args: argparse.Namespace) -> int:
     except OSError as exc:  # no pseudo-terminal, an unwritable link directory
         print(f"sim bioloid: the virtual robot could not start: {exc}", file=sys.stderr)
         return 3
+    except KeyboardInterrupt:  # Ctrl-C while it starts: stopped, as after it started
+        return 0
 
 
 def _bench(args: argparse.Namespace) -> int:

@@ -57,7 +57,8 @@ class VirtualRobotProcess:
         while not (self.port and os.path.exists(self.port)):
             if self.process.poll() is not None or time.monotonic() > deadline:
                 self.__exit__()
-                raise SimulatorMissing("the virtual Bioloid did not start; run `sim bioloid` by hand to see why")
+                raise SimulatorMissing("the virtual Bioloid did not start: `sim bioloid` says why just above (run it "
+                                       "by hand to see more)")
             time.sleep(0.05)
         return self.port
 
