@@ -12,6 +12,10 @@ input, one per line::
     carry                              put the robot back at its start in front of the wall
     status | quit
 
+A bad command (a typo, an ID that is not one of the robot's AX-12s, a distance outside 0–10 m)
+gets one ``error: ...`` line on standard error; the robot runs on and ``quit`` always works.
+``--robot`` is a kit name or a robot description file with one kit's servo and IR sensor IDs.
+
 Standard output is for programs: after the two first lines it carries only ``carried`` (the
 answer to ``carry``) and the operator's events, ``event wall`` (the robot touched the wall),
 ``event fell`` and ``event over`` (it turned over), each the first since the last carry.
