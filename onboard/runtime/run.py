@@ -44,7 +44,7 @@ from onboard.agent import Agent, AgentConfig
 from onboard.bfset import BFSet, grid_bfset
 from onboard.qlambda import QLambdaConfig
 from onboard.robot import cm5
-from onboard.robot.description import IRCalibration, RobotDescription, load_description
+from onboard.robot.description import SHIPPED, IRCalibration, RobotDescription, load_description
 from onboard.robot.protocol import LINK_BAUDS, CommError, DynamixelBus, PortError, ServoError
 from onboard.robot.robot import Robot
 from onboard.runlog import open_run_log
@@ -541,7 +541,8 @@ def _run_virtual(cfg: RunConfig, description: RobotDescription, agent: Agent, lo
     """Start the virtual robot of ``description`` (``sim bioloid``) and run on it."""
     from onboard.runtime.virtual import VirtualOperator, VirtualRobotProcess
 
-    robot = description.name if description.source.startswith("shipped") else str(Path(description.source).resolve())
+    # sim bioloid's own process: a description file by its full path (it is the kit whose IDs it has)
+    robot = description.name if cfg.robot in (*SHIPPED, "sim") else str(Path(cfg.robot).resolve())
     virtual = VirtualRobotProcess(robot, clock=cfg.clock, control_period=description.control_period,
                                   wall_distance=cfg.wall_distance, seed=cfg.seed,
                                   controller="cm5" if cfg.link == "cm5" else None)
