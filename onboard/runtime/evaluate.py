@@ -20,7 +20,7 @@ from onboard.agent import GreedyPolicy
 from onboard.formats import read_log
 from onboard.learnt import LearntError, check_fits, evaluation_header, load_learnt, summarize
 from onboard.runlog import open_run_log
-from onboard.runtime.run import RunConfig, Runner, RunError, drive, prepare
+from onboard.runtime.run import RunConfig, Runner, RunError, drive, log_header, prepare
 
 # what an evaluation takes from the command line; the rest of the RunConfig is the source run's
 REACH_OPTIONS = ("port", "link", "baud", "clock", "auto_start", "log_dir")
@@ -87,9 +87,7 @@ def evaluate(cfg: EvalConfig, out: TextIO = sys.stderr) -> EvalOutcome:
                method=source.method,
                bfset_digest=learnt.header.get("bfset_digest"))
     log = open_run_log(Path(cfg.log_dir), f"{description.name}-{method}-seed{run_cfg.seed}-eval", learnt.agent,
-                       task="crawl", robot=description.name, robot_source=description.source,
-                       run_config=dataclasses.asdict(run_cfg), episodes=cfg.episodes,
-                       evaluation=evaluation_header(learnt, cfg.episodes))
+                       **log_header(run_cfg, description), evaluation=evaluation_header(learnt, cfg.episodes))
     print(f"evaluating the learner of {path} after {learnt.episode} episodes, greedily; log: {log.path}",
           file=out, flush=True)
     code = drive(run_cfg, description, GreedyPolicy(learnt.agent), log, out, runner=EvalRunner)

@@ -235,7 +235,7 @@ def test_onboard_eval_bad_input_is_one_line_exit_2(spider_log, toy_log, tmp_path
         log, needle = tmp_path / "agent.msgpack", "an agent file has no robot run"
         export(load_learnt(spider_log), log)
     else:
-        log, needle = spider_log, "no checkpoint after 9 episodes; --episode can be 1, 2"
+        log, needle = spider_log, "no checkpoint after 9 episodes; --episode can be 0, 1, 2"  # 0: the fresh learner
     args = ["eval", str(log), "--auto-start", "--log-dir", str(tmp_path / "eval")]
     done = _onboard(*args, *(["--episode", "9"] if case == "no-such-episode" else []))
     assert done.returncode == 2
