@@ -35,7 +35,7 @@ from onboard.robot.protocol import LINK_BAUDS, CommError, PortError, ServoError
 from onboard.robot.robot import Robot
 
 DEFAULT_PORT = os.environ.get("FIRMWARE_TOOLS_PORT", "/dev/ttyUSB0")
-# SDK LATENCY_TIMER for scans: a missing ID costs ≈4 ms instead of 34 ms. A CM-5's cable often
+# The adapter latency assumed while sweeping IDs: a missing ID costs ≈6 ms. A CM-5's cable often
 # ends in a USB-serial adapter that holds replies for up to 16 ms: its timeouts must outlast that.
 SCAN_LATENCY_MS = {"direct": 1.0, "cm5": 10.0}
 SYSFS_USB_SERIAL = Path("/sys/bus/usb-serial/devices")
@@ -79,6 +79,9 @@ def cmd_scan(args, out: Out) -> int:
         bauds = [args.baud]
     found: list[dict] = []
     skipped: list[str] = []
+    unreadable: dict[int, str] = {}  # answered a ping, then no valid reply to the reads that describe it
+    garbled: set[int] = set()  # sent corrupt replies only
+    bad = 0  # corrupt, late or foreign replies discarded
     t0 = time.monotonic()
     for bps in bauds:
         value = F.baud_value(bps)
@@ -87,19 +90,20 @@ def cmd_scan(args, out: Out) -> int:
         if args.all_bauds and F.port_rate(value) is None:
             skipped.append(f"{F.device_bps(value):.0f}")
             continue
-        # at low rates the reply itself takes longer: add half of 20 bytes' wire time to the timeout
-        latency = args.scan_latency_ms + 0.5 * 20 * 10 / F.device_bps(value) * 1e3
         with open_link(args, baud=bps) as link:  # a CM-5 handshake's probes at the safe timeouts
-            link.set_latency(latency)
-            hits = {}
-            for _ in range(max(1, args.passes)):  # later passes: only the silent IDs (a reply lost to load)
-                for i in ids:
-                    if i not in hits and (model := link.ping(i)) is not None:
-                        hits[i] = model
-            hits = dict(sorted(hits.items()))
-            link.set_latency(args.latency_ms)  # the details: safe timeouts
-            for i, model in hits.items():
-                found.append(describe_device(link, i, model))
+            with link.sweeping(args.scan_latency_ms):  # the packet timeout counts the wire time at this rate
+                hits = {}
+                for _ in range(max(1, args.passes)):  # later passes: only the silent IDs (a reply lost to load)
+                    for i in ids:
+                        if i not in hits and (model := link.ping(i)) is not None:
+                            hits[i] = model
+            for i, model in sorted(hits.items()):  # the details: the patient retries of every command
+                try:
+                    found.append(describe_device(link, i, model))
+                except DeviceError as exc:  # it answered the sweep, then not the reads: named, not fatal
+                    unreadable[i] = str(exc)
+            garbled.update(link.corrupt_ids - set(hits))
+            bad += link.bus.corrupt_replies + link.bus.stale_replies
     elapsed = time.monotonic() - t0
     if out.json:
         out.data(found)
@@ -117,7 +121,23 @@ def cmd_scan(args, out: Out) -> int:
                      + ("the servo cable between the controller and the robot; a servo at another rate than the "
                         "controller's is reached only through a USB2Dynamixel/U2D2 (`scan --all-bauds`)"
                         if args.link == "cm5" else "try --all-bauds"))
-    return 0 if found else 3
+    _report_bad_replies(bad, garbled, unreadable, sys.stderr if out.json else sys.stdout)
+    return 0 if found or unreadable else 3
+
+
+def _report_bad_replies(bad: int, garbled: set[int], unreadable: dict[int, str], stream) -> None:
+    """What a scan found wrong on the wire: how many replies were bad, and the devices it could
+    not read (to stderr beside --json, so that stdout stays one JSON document)."""
+    lines = []
+    if bad:
+        lines.append(f"{bad} bad replies (corrupt, late or foreign) discarded and tried again")
+    if garbled:
+        lines.append(f"ID(s) {', '.join(map(str, sorted(garbled)))} answered only with corrupt replies: check the "
+                     "cable and the baud rate, and scan again")
+    for i, why in sorted(unreadable.items()):
+        lines.append(f"ID {i} answered a ping but not the reads that describe it: {why}")
+    for line in lines:
+        print(line, file=stream, flush=True)
 
 
 def cmd_read(args, out: Out) -> int:
@@ -184,10 +204,8 @@ def _targets(args, link: Link) -> list[int]:
     if args.all:
         if args.robot:
             return [s.id for s in load_robot(args.robot).servos]
-        link.set_latency(args.scan_latency_ms)
-        ids = [i for i in range(F.MAX_ID + 1) if link.ping(i) == F.AX12_MODEL]
-        link.set_latency(args.latency_ms)
-        return ids
+        with link.sweeping(args.scan_latency_ms):
+            return [i for i in range(F.MAX_ID + 1) if link.ping(i) == F.AX12_MODEL]
     if args.id is None:
         raise UsageError("give --id N or --all")
     return [check_id(args.id)]
@@ -428,9 +446,8 @@ def cmd_health(args, out: Out) -> int:
             robot = load_robot(args.robot)
             ids = [s.id for s in robot.servos] + [robot.ir_sensor_id]
         else:
-            link.set_latency(args.scan_latency_ms)
-            ids = [i for i in range(F.MAX_ID + 1) if link.ping(i) is not None]
-            link.set_latency(args.latency_ms)
+            with link.sweeping(args.scan_latency_ms):
+                ids = [i for i in range(F.MAX_ID + 1) if link.ping(i) is not None]
         link.alarms.clear()
         rows = [read_health(link, i) for i in ids]
     for r in rows:
@@ -628,10 +645,13 @@ def build_parser() -> argparse.ArgumentParser:
                              f"controller must be in manage mode ({cm5.MANAGE_MODE_STEPS}), or still in "
                              "pass-through from an earlier run (only a power cycle leaves it)")
     common.add_argument("--json", action="store_true", help="machine-readable output (JSON on stdout)")
-    common.add_argument("--latency-ms", type=float, default=16.0,
-                        help="dynamixel_sdk LATENCY_TIMER in ms: the reply timeout is 2×this + 2 ms (default 16)")
+    common.add_argument("--latency-ms", type=float,
+                        help="the USB adapter's latency in ms (default: an FTDI's latency_timer from sysfs, 16 for "
+                             "another USB-serial chip, 0 for a pty); the packet timeout is the wire time + return "
+                             "delay + 2×this + 3 ms (15 ms on a pty); every transaction is tried up to 10 times")
     common.add_argument("--scan-latency-ms", type=float,
-                        help=f"LATENCY_TIMER while sweeping IDs (default {SCAN_LATENCY_MS['direct']:g}: ≈4 ms per "
+                        help=f"adapter latency assumed while sweeping IDs (default {SCAN_LATENCY_MS['direct']:g}: "
+                             "≈6 ms per "
                              f"missing ID; {SCAN_LATENCY_MS['cm5']:g} with --link cm5, whose cable's USB-serial "
                              "adapter may hold a reply up to 16 ms)")
     with_baud = argparse.ArgumentParser(add_help=False, parents=[common])

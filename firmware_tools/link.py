@@ -7,10 +7,11 @@ controller to pass-through, and a controller that does not confirm is a DeviceEr
 """
 from __future__ import annotations
 
-import dynamixel_sdk.port_handler as _sdk_port
+from contextlib import contextmanager
 
 from firmware_tools import fields as F
-from onboard.robot.protocol import LINK_BAUDS, CommError, DynamixelBus, PortError, ServoError
+from onboard.robot.protocol import (LINK_BAUDS, SWEEP_RETRY, SYSTEM_MARGIN_S, CommError, DynamixelBus, PortError,
+                                    ServoError)
 
 LINKS = tuple(LINK_BAUDS)
 CM5_RATE_WHY = ("the port speed is the controller's, and it talks to the servos at its own rate (1 Mbps in the "
@@ -62,9 +63,11 @@ class Link:
     bits (voltage, overheating, overload) that come with every status of an alarmed servo do not
     fail a transaction: they are collected in ``alarms``. ``baud`` is the port's speed (None:
     the link's own, 57 600 through a CM-5); ``probe_ids`` are IDs expected to answer, by which
-    a CM-5 left in pass-through by an earlier run is recognised."""
+    a CM-5 left in pass-through by an earlier run is recognised. Every transaction is tried
+    again on a lost, corrupt or late reply (the bus layer's set-up retries: bounded tries of
+    one packet timeout each); ``latency_ms`` overrides the adapter latency read from sysfs."""
 
-    def __init__(self, port: str, baud: float | None = None, *, latency_ms: float = 16.0, link: str = "direct",
+    def __init__(self, port: str, baud: float | None = None, *, latency_ms: float | None = None, link: str = "direct",
                  probe_ids: tuple[int, ...] = (1,)) -> None:
         self.value, self.rate = resolve_baud(baud or LINK_BAUDS[link])
         self.port = port
@@ -73,6 +76,7 @@ class Link:
         self.bus = DynamixelBus(port, self.rate, latency_ms=latency_ms, link=link, probe_ids=probe_ids)
         self.alarms: dict[int, int] = {}
         self.models: dict[int, int] = {}
+        self.corrupt_ids: set[int] = set()  # IDs that sent a corrupt reply and, at that ping, no good one
 
     def open(self) -> "Link":
         try:
@@ -90,9 +94,18 @@ class Link:
     def __exit__(self, *exc: object) -> None:
         self.close()
 
-    def set_latency(self, latency_ms: float) -> None:
-        """The SDK's packet timeout is 2·LATENCY_TIMER + 2 ms + bytes; lower = faster misses."""
-        _sdk_port.LATENCY_TIMER = latency_ms
+    @contextmanager
+    def sweeping(self, latency_ms: float):
+        """While the block runs, pings are a sweep over IDs: one try each, timed as if the
+        adapter held replies ``latency_ms`` with the margin of a serial port (a missing ID
+        costs a few ms); later passes of the sweep try the silent IDs again."""
+        timing, retry = self.bus.timing, self.bus.retry
+        self.bus.set_adapter_latency(latency_ms, SYSTEM_MARGIN_S["serial"])
+        self.bus.retry = SWEEP_RETRY
+        try:
+            yield self
+        finally:
+            self.bus.timing, self.bus.retry = timing, retry
 
     @property
     def where(self) -> str:
@@ -116,7 +129,8 @@ class Link:
         except ServoError as exc:
             model = self._servo_error(dxl_id, exc, "ping")
         except CommError:
-            return None  # a corrupt reply: treat as absent; the caller may retry
+            self.corrupt_ids.add(dxl_id)
+            return None  # corrupt replies only: absent for now; the caller may try again
         except PortError as exc:
             raise DeviceError(str(exc)) from None
         if model is not None:

@@ -4,12 +4,34 @@ One :class:`DynamixelBus` wraps a ``PortHandler`` and ``PacketHandler(1.0)`` and
 SDK's (value, result, error) triples into values or exceptions:
 
 - :class:`PortError`: the port cannot be opened (missing, no permission, busy) or vanished;
-- :class:`CommError`: no reply or a corrupt reply (the SDK's result code, named);
+- :class:`CommError`: no reply or a corrupt reply, after every retry;
 - :class:`ServoError`: the servo answered with error bits (overheating, overload, …).
 
-The SDK's packet timeout is (bytes × byte time) + 2·LATENCY_TIMER + 2 ms, with the module
-constant LATENCY_TIMER = 16 ms by default; ``latency_ms`` sets it (1 ms matches an FTDI
-adapter whose latency_timer is 1), so a missing servo costs a few ms instead of 34 ms.
+Transactions resynchronise (issue 15). Protocol 1.0 has no sequence numbers, so a status
+packet that arrives after its request timed out is read by whatever request comes next. Every
+request therefore (1) starts on an empty input buffer (the SDK's ``txPacket`` flushes it),
+(2) accepts only a status whose ID and, for a read, length match the request; any other is
+discarded and counted in ``stale_replies`` (a stale reply of the very same ID and length, to a
+retry of the same read, carries the same field a few ms older: it is taken), and (3) is tried
+again on a lost or corrupt reply, ``Retry.attempts`` times within ``Retry.budget_s``; every
+failed try is counted in ``comm_errors``. The same holds through a CM-5 (it relays the same
+packets). The SDK's ``txRxPacket`` cannot do (2): it takes any status of the right ID, and
+its ``read*TxRx`` index the data before checking its length (an IndexError on a late ping
+reply). So requests are sent with the SDK's ``txPacket`` and status packets framed by its
+``rxPacket``, and the matching and retrying is this module's thin layer on top.
+
+The SDK's ``PortHandler`` opens pyserial with ``timeout=0`` and its ``rxPacket`` loops on
+``readPort`` until the packet timeout: a busy wait that took ≈ 60 % of a core (two thirds of
+it system time) in a lockstep run, starving the emulator on a 2-core machine. ``_WaitingPort``
+makes ``readPort`` wait in ``select`` until a byte comes or the packet deadline passes.
+
+Packet timeouts come from the link (:class:`TimeoutPolicy`): both packets' wire time at the
+port's baud rate, the servos' return delay, twice the USB adapter's latency (an FTDI holds
+received bytes up to its ``latency_timer``, read from sysfs; other USB-serial chips are
+assumed to hold them 16 ms, dynamixel_sdk's figure; a pty holds nothing), the CM-5's relay
+and a margin for the operating system. On the virtual robot's lockstep clock the reply to a
+read after a sync write waits for a physics period: nothing there is real time, so the margin
+is 2 s, which no scheduling delay reaches.
 
 Links (``link``): ``direct``, a USB2Dynamixel/U2D2 on the AX bus (1 Mbps by default), or
 ``cm5``, the kit's CM-5/CM-510 in pass-through mode (57 600 baud by default;
@@ -20,14 +42,17 @@ command; it is recognised when one of ``probe_ids`` answers a ping through it.
 """
 from __future__ import annotations
 
+import dataclasses
 import errno
 import os
+import select
 import termios
 import time
+from dataclasses import dataclass
+from pathlib import Path
 from typing import Mapping, Sequence
 
 import dynamixel_sdk as sdk
-from dynamixel_sdk import port_handler as _sdk_port
 
 from onboard.robot import ax, cm5
 
@@ -36,6 +61,13 @@ Field = tuple[int, int]  # (address, size in bytes)
 # What a vanished port raises from inside the SDK: pyserial's SerialException is an OSError;
 # a tcflush on a closed pty raises termios.error.
 _PORT_FAILURES = (OSError, termios.error)
+SYSFS_USB_SERIAL = Path("/sys/bus/usb-serial/devices")
+INST_PING, INST_READ, INST_WRITE = 1, 2, 3
+STATUS_BYTES = 6  # FF FF ID LEN ERR CHK, without parameters
+MAX_RETURN_DELAY_US = 508  # return_delay_time 254 × 2 µs: what a servo not yet read may take
+UNKNOWN_USB_LATENCY_S = 0.016  # a USB-serial chip whose buffering is unknown: dynamixel_sdk's LATENCY_TIMER
+CM5_RELAY_S = 0.002  # the controller's store-and-forward, both ways
+SYSTEM_MARGIN_S = {"serial": 0.003, "pty": 0.015, "lockstep": 2.0}  # scheduling slack on top of the link
 
 
 class PortError(RuntimeError):
@@ -62,20 +94,118 @@ class ServoError(RuntimeError):
         self.dxl_id, self.bits, self.value = dxl_id, bits, value
 
 
-class DynamixelBus:
-    """A Protocol 1.0 bus on one serial port; a context manager that closes the port."""
+@dataclass(frozen=True)
+class Retry:
+    """How often a transaction is tried: ``attempts`` times, and no new try once ``budget_s``
+    has passed since the first (None: no time limit beyond attempts × packet timeout)."""
 
-    def __init__(self, port: str, baud: int | None = None, *, latency_ms: float = 1.0, link: str = "direct",
-                 probe_ids: Sequence[int] = (1,)) -> None:
+    attempts: int
+    budget_s: float | None = None
+
+
+SETUP_RETRY = Retry(attempts=10)  # set-up and tools: 0.2¹⁰ ≈ 1e-7 with 20 % of the replies lost
+TICK_RETRY = Retry(attempts=3, budget_s=0.05)  # a tick's read: half the 10 Hz period at most
+SWEEP_RETRY = Retry(attempts=1)  # a scan's sweep of IDs: later passes try the silent ones again
+
+
+def adapter_latency(port: str, sysfs: Path = SYSFS_USB_SERIAL) -> tuple[float, str]:
+    """(seconds the port's adapter may hold a reply, where that figure comes from)."""
+    device = os.path.realpath(port)
+    tty = os.path.basename(device)
+    if device.startswith("/dev/pts/"):
+        return 0.0, "a pty (no adapter)"
+    path = sysfs / tty / "latency_timer"
+    try:
+        return int(path.read_text().strip()) / 1e3, f"FTDI latency_timer {path}"
+    except (OSError, ValueError):
+        return UNKNOWN_USB_LATENCY_S, f"{tty}: not an FTDI (no {path}): assumed"
+
+
+@dataclass(frozen=True)
+class TimeoutPolicy:
+    """The packet timeout of a link (see the module docstring):
+    wire + return delay + 2 × adapter latency + relay + margin."""
+
+    baud: int
+    adapter_latency_s: float
+    adapter: str  # where the latency figure comes from
+    margin_s: float
+    relay_s: float = 0.0  # a CM-5's store-and-forward
+    return_delay_s: float = MAX_RETURN_DELAY_US * 1e-6
+
+    @classmethod
+    def for_link(cls, port: str, baud: int, link: str = "direct", *, latency_ms: float | None = None,
+                 lockstep: bool = False) -> "TimeoutPolicy":
+        """The policy of ``port``; ``latency_ms`` overrides the adapter's latency (sysfs)."""
+        latency, adapter = adapter_latency(port)
+        if latency_ms is not None:
+            latency, adapter = latency_ms / 1e3, "given"
+        pty = os.path.realpath(port).startswith("/dev/pts/")
+        margin = SYSTEM_MARGIN_S["lockstep" if lockstep else "pty" if pty else "serial"]
+        return cls(baud, latency, adapter, margin, CM5_RELAY_S if link == "cm5" else 0.0)
+
+    def timeout_s(self, request_bytes: int, reply_bytes: int) -> float:
+        wire = (request_bytes + reply_bytes) * 10.0 / self.baud  # 8N1, half duplex: both packets
+        if self.relay_s:  # behind a CM-5 both packets cross the AX bus at 1 Mbps too
+            wire += (request_bytes + reply_bytes) * 10.0 / LINK_BAUDS["direct"]
+        return wire + self.return_delay_s + 2 * self.adapter_latency_s + self.relay_s + self.margin_s
+
+    def describe(self) -> str:
+        read = self.timeout_s(8, 8)
+        return (f"packet timeout {read * 1e3:.1f} ms for a 2-byte read at {self.baud} baud: wire, return delay "
+                f"{self.return_delay_s * 1e3:.2f} ms, 2 × adapter latency {self.adapter_latency_s * 1e3:g} ms "
+                f"({self.adapter}){f', CM-5 relay {self.relay_s * 1e3:g} ms' if self.relay_s else ''}, margin "
+                f"{self.margin_s * 1e3:g} ms")
+
+
+class _WaitingPort(sdk.PortHandler):
+    """dynamixel_sdk's PortHandler that counts the flushes that drop something, and whose
+    ``readPort`` sleeps in ``select`` until a byte is there or the packet deadline has passed
+    instead of returning at once: the SDK's ``rxPacket`` calls it in a loop, which otherwise
+    spins on the CPU for the whole wait."""
+
+    flushes = 0  # requests that found bytes in the input buffer (a late reply), dropped unread
+
+    def clearPort(self):
+        if self.ser.in_waiting:
+            self.flushes += 1
+        self.ser.reset_input_buffer()
+
+    def readPort(self, length):
+        if not self.ser.in_waiting:
+            left_ms = self.packet_timeout - self.getTimeSinceStart()
+            if left_ms > 0:
+                select.select([self.ser.fileno()], [], [], left_ms / 1e3)
+        return self.ser.read(length)
+
+
+class DynamixelBus:
+    """A Protocol 1.0 bus on one serial port; a context manager that closes the port.
+
+    ``latency_ms`` overrides the adapter latency read from sysfs; ``lockstep``: the virtual
+    robot's lockstep clock (long timeouts, see the module docstring); ``retry``: the default
+    retries of every transaction (set-up's); a call may pass its own (a tick's)."""
+
+    def __init__(self, port: str, baud: int | None = None, *, latency_ms: float | None = None, link: str = "direct",
+                 probe_ids: Sequence[int] = (1,), lockstep: bool = False, retry: Retry = SETUP_RETRY) -> None:
         if link not in LINK_BAUDS:
             raise ValueError(f"link {link!r}: use one of {', '.join(LINK_BAUDS)}")
         self.port_name, self.link, self.probe_ids = port, link, tuple(probe_ids)
         self.baud = baud or LINK_BAUDS[link]
         self.byte_time = 10.0 / self.baud  # 8N1: ten bits a byte
-        _sdk_port.LATENCY_TIMER = latency_ms
-        self._port = sdk.PortHandler(port)
+        self.timing = TimeoutPolicy.for_link(port, self.baud, link, latency_ms=latency_ms, lockstep=lockstep)
+        self.retry = retry
+        self._port = _WaitingPort(port)
         self._packet = sdk.PacketHandler(1.0)
         self._open = False
+        self.comm_errors = 0  # failed tries (no reply, corrupt reply), the retried ones included
+        self.corrupt_replies = 0  # of those, the ones whose status came corrupt (checksum, cut short)
+        self._discarded = 0  # status packets of another ID or length than the request's
+
+    @property
+    def stale_replies(self) -> int:
+        """Late or foreign replies dropped: read and discarded, or flushed before a request."""
+        return self._discarded + self._port.flushes
 
     def open(self) -> "DynamixelBus":
         if not os.path.exists(self.port_name):
@@ -103,6 +233,18 @@ class DynamixelBus:
                 raise
         return self
 
+    def reopen(self) -> None:
+        """Open the port again behind the same path (a re-plugged cable); PortError while it
+        is not back. Through a CM-5 the controller is still in pass-through (only its power
+        cycle leaves it), which ``open`` recognises."""
+        if self._open:
+            try:
+                self._port.closePort()
+            except _PORT_FAILURES:
+                pass
+            self._open = False
+        self.open()
+
     def _enter_pass_through(self) -> None:
         try:
             cm5.enter_pass_through(self._port.ser)
@@ -117,10 +259,10 @@ class DynamixelBus:
                                    f"answer through it. {cm5.MANAGE_MODE_HELP}") from None
 
     def _answers(self, dxl_id: int) -> bool:
-        """A clean ping reply. A controller in manage mode echoes the ping, which the SDK reads
-        as a status packet whose error byte is the instruction code: never zero."""
+        """A clean ping reply. A controller in manage mode echoes the ping: an echo has the
+        ID and length of a ping's status, but its error byte is the instruction code (1)."""
         try:
-            return self.ping(dxl_id) is not None
+            return self.ping(dxl_id, retry=SWEEP_RETRY) is not None
         except (CommError, ServoError):
             return False
 
@@ -132,7 +274,10 @@ class DynamixelBus:
 
     def close(self) -> None:
         if self._open:
-            self._port.closePort()
+            try:
+                self._port.closePort()
+            except _PORT_FAILURES:
+                pass
             self._open = False
 
     def __enter__(self) -> "DynamixelBus":
@@ -142,61 +287,108 @@ class DynamixelBus:
         self.close()
 
     # ------------------------------------------------------------------ transactions
-    def _check(self, dxl_id: int, what: str, result: int, error: int, value: int | None = None) -> None:
-        if result != sdk.COMM_SUCCESS:
-            # After a failed transaction the SDK can leave is_using set (SPEC §4): clear it.
-            self._port.is_using = False
-            if not os.path.exists(self.port_name):
-                raise PortError(f"{self.port_name}: the port vanished (cable unplugged?); plug it back in")
-            raise CommError(f"servo {dxl_id}: {what}: {self._packet.getTxRxResult(result)}", result)
-        if error:
-            raise ServoError(dxl_id, error, value)
-
-    def _transact(self, call, dxl_id: int, what: str, *args):
-        try:
-            out = call(self._port, dxl_id, *args)
-        except _PORT_FAILURES as exc:
-            self._port.is_using = False
-            raise self._vanished(exc) from None
-        except IndexError:
-            # The SDK takes any status of the right ID, and indexes its data before checking
-            # the length: a short one is a late reply to an earlier request (e.g. a ping's).
-            self._port.is_using = False
-            raise CommError(f"servo {dxl_id}: {what}: a reply without the data asked for (a late reply to an "
-                            "earlier request?)", sdk.COMM_RX_CORRUPT) from None
-        return out
-
     def _vanished(self, exc: BaseException) -> PortError:
         detail = getattr(exc, "strerror", None) or exc
         return PortError(f"{self.port_name}: {detail}; the port vanished (cable unplugged?): plug it back in")
 
-    def ping(self, dxl_id: int) -> int | None:
-        """The model number, or None when nothing answers at that ID."""
-        model, result, error = self._transact(self._packet.ping, dxl_id, "ping")
-        if result == sdk.COMM_RX_TIMEOUT:
+    def _failed(self, what: str, result: int) -> CommError | PortError:
+        """The error of a failed try: PortError when the port has vanished meanwhile."""
+        self._port.is_using = False
+        if not os.path.exists(self.port_name):
+            return self._vanished(OSError("no such port"))
+        return CommError(f"{what}: {self._packet.getTxRxResult(result)}", result)
+
+    def _exchange(self, dxl_id: int, instruction: int, params: Sequence[int], n_data: int, what: str) -> tuple[list, int]:
+        """One try: send the request, wait for its status; (data, error bits).
+
+        Status packets of another ID, or of another length than ``n_data`` data bytes, are
+        stale or foreign: discarded and counted; the wait goes on to the same deadline."""
+        request = [0xFF, 0xFF, dxl_id, len(params) + 2, instruction, *params, 0]
+        try:
+            result = self._packet.txPacket(self._port, request)  # flushes the input, sets the checksum
+            if result != sdk.COMM_SUCCESS:
+                raise self._failed(what, result)
+            self._port.setPacketTimeoutMillis(1e3 * self.timing.timeout_s(len(request), STATUS_BYTES + n_data))
+            while True:
+                status, result = self._packet.rxPacket(self._port)
+                if result != sdk.COMM_SUCCESS:
+                    raise self._failed(what, result)
+                if status[2] == dxl_id and status[3] == n_data + 2:
+                    return status[5:5 + n_data], status[4]
+                self._discarded += 1
+        except _PORT_FAILURES as exc:
             self._port.is_using = False
-            return None
-        self._check(dxl_id, "ping", result, error, model)
+            raise self._vanished(exc) from None
+
+    def _transact(self, dxl_id: int, instruction: int, params: Sequence[int], n_data: int, what: str,
+                  retry: Retry | None) -> tuple[list, int]:
+        """``_exchange`` tried again on a lost or corrupt reply, as ``retry`` (or the bus's) allows."""
+        retry = retry or self.retry
+        start = time.monotonic()
+        for attempt in range(1, retry.attempts + 1):
+            try:
+                return self._exchange(dxl_id, instruction, params, n_data, what)
+            except CommError as exc:
+                self.comm_errors += 1
+                self.corrupt_replies += exc.result == sdk.COMM_RX_CORRUPT
+                out_of_time = retry.budget_s is not None and time.monotonic() - start >= retry.budget_s
+                if attempt == retry.attempts or out_of_time:
+                    raise
+        raise AssertionError("unreachable")
+
+    def ping(self, dxl_id: int, *, retry: Retry | None = None) -> int | None:
+        """The model number, or None when nothing answers at that ID (after every try)."""
+        try:
+            _, error = self._transact(dxl_id, INST_PING, (), 0, f"servo {dxl_id}: ping", retry)
+        except CommError as exc:
+            if exc.result == sdk.COMM_RX_TIMEOUT:
+                return None
+            raise
+        model = self._read_raw(dxl_id, ax.MODEL_NUMBER, retry)  # a ping's status carries no model
+        if error:
+            raise ServoError(dxl_id, error, model)
         return model
 
-    def read(self, dxl_id: int, field: Field) -> int:
+    def _read_raw(self, dxl_id: int, field: Field, retry: Retry | None) -> int:
         address, size = field
-        call = {1: self._packet.read1ByteTxRx, 2: self._packet.read2ByteTxRx}[size]
-        value, result, error = self._transact(call, dxl_id, "read", address)
-        self._check(dxl_id, f"read address {address}", result, error, value)
+        data, error = self._transact(dxl_id, INST_READ, (address, size), size, f"servo {dxl_id}: read address "
+                                     f"{address}", retry)
+        value = int.from_bytes(bytes(data), "little")
+        if error:
+            raise ServoError(dxl_id, error, value)
         return value
 
-    def write(self, dxl_id: int, field: Field, value: int) -> None:
+    def read(self, dxl_id: int, field: Field, *, retry: Retry | None = None) -> int:
+        return self._read_raw(dxl_id, field, retry)
+
+    def write(self, dxl_id: int, field: Field, value: int, *, retry: Retry | None = None) -> None:
         address, size = field
-        call = {1: self._packet.write1ByteTxRx, 2: self._packet.write2ByteTxRx}[size]
+        raw = int(value)
+        data = [raw & 0xFF] if size == 1 else [raw & 0xFF, (raw >> 8) & 0xFF]
+        if dxl_id == ax.BROADCAST_ID:  # no status: send, and hold the wire until it has left
+            self._send_only(dxl_id, INST_WRITE, [address, *data])
+            return
+        _, error = self._transact(dxl_id, INST_WRITE, [address, *data], 0, f"servo {dxl_id}: write address "
+                                  f"{address}", retry)
+        if error:
+            raise ServoError(dxl_id, error)
+
+    def _send_only(self, dxl_id: int, instruction: int, params: Sequence[int]) -> None:
+        request = [0xFF, 0xFF, dxl_id, len(params) + 2, instruction, *params, 0]
         sent = time.perf_counter()
-        result, error = self._transact(call, dxl_id, "write", address, int(value))
-        self._check(dxl_id, f"write address {address}", result, error)
-        if dxl_id == ax.BROADCAST_ID:
-            self._hold_wire(7 + size, sent)  # FF FF ID LEN INST ADDR data CHK, no reply
+        try:
+            result = self._packet.txPacket(self._port, request)
+        except _PORT_FAILURES as exc:
+            self._port.is_using = False
+            raise self._vanished(exc) from None
+        self._port.is_using = False
+        if result != sdk.COMM_SUCCESS:
+            raise self._failed(f"servo {dxl_id}: write", result)
+        self._hold_wire(len(request), sent)
 
     def sync_write(self, field: Field, values: Mapping[int, int]) -> None:
-        """One SYNC_WRITE packet of ``field`` for several servos (no replies)."""
+        """One SYNC_WRITE packet of ``field`` for several servos (no replies; the SDK's
+        ``txPacket`` flushes the input buffer first, as for every request)."""
         address, size = field
         sent = time.perf_counter()
         group = sdk.GroupSyncWrite(self._port, self._packet, address, size)
@@ -208,9 +400,10 @@ class DynamixelBus:
         except _PORT_FAILURES as exc:
             self._port.is_using = False
             raise self._vanished(exc) from None
+        self._port.is_using = False
         if result != sdk.COMM_SUCCESS:
-            self._port.is_using = False
-            raise CommError(f"sync write: {self._packet.getTxRxResult(result)}", result)
+            self.comm_errors += 1
+            raise self._failed("sync write", result)
         self._hold_wire(8 + len(values) * (size + 1), sent)  # FF FF FE LEN INST ADDR L (ID data)… CHK
 
     def _hold_wire(self, n_bytes: int, sent: float) -> None:
@@ -221,3 +414,13 @@ class DynamixelBus:
         left = sent + n_bytes * self.byte_time - time.perf_counter()
         if left > 0:
             time.sleep(left)
+
+    def adopt_return_delay(self, return_delay_us: float) -> None:
+        """Time replies by the servos' real return delay (the largest on the bus), once read."""
+        self.timing = dataclasses.replace(self.timing, return_delay_s=return_delay_us * 1e-6)
+
+    def set_adapter_latency(self, latency_ms: float, margin_s: float | None = None) -> None:
+        """Time replies as if the adapter held them ``latency_ms`` (a scan's sweep: short)."""
+        margin = self.timing.margin_s if margin_s is None else margin_s
+        self.timing = dataclasses.replace(self.timing, adapter_latency_s=latency_ms / 1e3, adapter="given",
+                                          margin_s=margin)

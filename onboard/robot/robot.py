@@ -2,67 +2,89 @@
 
 Reads the sensed joints and the IR sensor, writes clamped goal positions for every servo in
 one SYNC_WRITE, and switches torque. Torque-off uses a broadcast write, so a single packet
-reaches every servo, including ones the description does not list.
+reaches every servo, including ones the description does not list; :meth:`Robot.torque_off`
+then reads every servo's torque_enable back and writes the ones still on again, and waits a
+bounded time for a vanished port (a re-plugged cable) to come back.
 
-A read whose reply is lost, late or corrupt (``CommError``) is tried again, up to
-``retries`` times while the read has taken less than ``retry_budget_s`` (half the 10 Hz
-period: a corrupt reply costs a fraction of a millisecond, a silent servo a whole packet
-timeout, which must not eat the control period). Every failed transaction, retried or not,
-is counted in ``comm_errors``.
+A tick's read whose reply is lost, late or corrupt is tried again by the bus layer as
+``tick_retry`` allows (``protocol.TICK_RETRY``: 3 tries within half the 10 Hz period: a
+corrupt reply costs a fraction of a millisecond, a silent servo a whole packet timeout, which
+must not eat the control period; in lockstep nothing is real time and only the tries count).
+Set-up reads use the bus's own, more patient retries. Every failed try, retried or not, is
+counted in ``comm_errors``; late or foreign replies discarded in ``stale_replies``.
 """
 from __future__ import annotations
 
 import time
+from dataclasses import dataclass
 
 import numpy as np
 
 from onboard.robot import ax
 from onboard.robot.description import RobotDescription
-from onboard.robot.protocol import CommError, DynamixelBus, ServoError
+from onboard.robot.protocol import TICK_RETRY, CommError, DynamixelBus, PortError, Retry, ServoError
 
 
 class MissingDevices(RuntimeError):
     """Servos or the sensor of the description do not answer."""
 
 
-class Robot:
-    retries = 2  # extra attempts of a failed read ...
-    retry_budget_s = 0.05  # ... while the read has taken less than this
+@dataclass(frozen=True)
+class TorqueOff:
+    """What a verified torque-off achieved: the servos that read torque_enable = 0 back, and
+    the others (no answer, or still on)."""
 
-    def __init__(self, bus: DynamixelBus, description: RobotDescription) -> None:
+    confirmed: tuple[int, ...]
+    unconfirmed: tuple[int, ...]
+
+    @property
+    def ok(self) -> bool:
+        return not self.unconfirmed
+
+    def describe(self) -> str:
+        if self.ok:
+            return "torque is off (every servo confirmed it)"
+        on = ", ".join(map(str, self.unconfirmed))
+        done = f"torque is off for servo(s) {', '.join(map(str, self.confirmed))}; " if self.confirmed else ""
+        return (f"{done}torque is NOT confirmed off for servo(s) {on} (no answer or still on): switch the robot's "
+                "power off")
+
+
+class Robot:
+    retries = 2  # extra attempts of a whole state read between episodes (each transaction has its own retries)
+    torque_off_s = 5.0  # how long a torque-off goes on writing and reading back
+    replug_wait_s = 30.0  # ... and waits for a vanished port to come back (a re-plugged cable)
+
+    def __init__(self, bus: DynamixelBus, description: RobotDescription, *, tick_retry: Retry = TICK_RETRY) -> None:
         self.bus, self.description = bus, description
+        self.tick_retry = tick_retry
         self._sensed = description.sensed_ids
         self._servo_ids = description.servo_ids
-        self.comm_errors = 0  # failed transactions (no reply, corrupt reply), retried ones included
+
+    @property
+    def comm_errors(self) -> int:
+        """Failed transactions (no reply, corrupt reply), retried ones included."""
+        return self.bus.comm_errors
+
+    @property
+    def stale_replies(self) -> int:
+        """Late or foreign status packets the bus discarded."""
+        return self.bus.stale_replies
 
     def _read(self, dxl_id: int, field, *, alarms_ok: bool = False) -> int:
-        start = time.perf_counter()
-        for attempt in range(self.retries + 1):
-            try:
-                return self.bus.read(dxl_id, field)
-            except ServoError as exc:  # the reply carries the value, and an alarm bit
-                if alarms_ok and exc.value is not None:
-                    return exc.value
-                raise
-            except CommError:
-                self.comm_errors += 1
-                if attempt == self.retries or time.perf_counter() - start >= self.retry_budget_s:
-                    raise
-        raise AssertionError("unreachable")
+        try:
+            return self.bus.read(dxl_id, field, retry=self.tick_retry)
+        except ServoError as exc:  # the reply carries the value, and an alarm bit
+            if alarms_ok and exc.value is not None:
+                return exc.value
+            raise
 
     def _ping(self, dxl_id: int) -> int | None:
-        """Set-up, no deadline: a lost or corrupt reply is tried again, ``retries`` times."""
-        for attempt in range(self.retries + 1):
-            try:
-                model = self.bus.ping(dxl_id)
-            except CommError:
-                self.comm_errors += 1
-                if attempt == self.retries:
-                    raise
-                continue
-            if model is not None or attempt == self.retries:
-                return model
-        return None
+        """Set-up, the bus's patient retries; an alarmed device still gives its model."""
+        try:
+            return self.bus.ping(dxl_id)
+        except ServoError as exc:
+            return exc.value
 
     def check_devices(self) -> dict[int, int]:
         """Ping every servo and the sensor; MissingDevices names the ones that are silent or wrong."""
@@ -78,6 +100,8 @@ class Robot:
                 parts.append("unexpected model at " + ", ".join(f"ID {i} ({found[i]})" for i in wrong))
             raise MissingDevices(f"{'; '.join(parts)} on {self.bus.port_name}. Check the cables and power, then "
                                  "`firmware-tools scan` to see what answers")
+        # the packet timeout counts the servos' real return delay from now on (the largest: 2 µs a unit)
+        self.bus.adopt_return_delay(2.0 * max(self._setup_read(i, ax.RETURN_DELAY) for i in found))
         return found
 
     def read_sensed(self, *, alarms_ok: bool = False) -> np.ndarray:
@@ -107,11 +131,7 @@ class Robot:
     def command(self, dof: np.ndarray) -> np.ndarray:
         """Send DoF targets as goal positions, clamped to every servo's limits; returns the raw goals."""
         raw = ax.rad_to_raw(self.description.servo_angles(np.asarray(dof, dtype=np.float64)))
-        try:
-            self.bus.sync_write(ax.GOAL_POSITION, dict(zip(self._servo_ids, raw.tolist())))
-        except CommError:
-            self.comm_errors += 1
-            raise
+        self.bus.sync_write(ax.GOAL_POSITION, dict(zip(self._servo_ids, raw.tolist())))
         return raw
 
     MIN_FREE_FRACTION = 0.3  # of the control period, left by a tick's bus work: less is worth a warning
@@ -142,6 +162,47 @@ class Robot:
         else:
             self.bus.write(ax.BROADCAST_ID, ax.TORQUE_ENABLE, 0)
 
+    def torque_off(self) -> TorqueOff:
+        """Torque off, verified by read-back: the broadcast, then every servo's torque_enable
+        read; one still on gets an addressed write and is read again, for ``torque_off_s``.
+        A vanished port is reopened as soon as it is back, for up to ``replug_wait_s``."""
+        pending = set(self._servo_ids)
+        start = time.monotonic()
+        while True:
+            try:
+                self.torque(False)
+                self._confirm_off(pending)
+            except PortError:
+                if time.monotonic() - start >= self.replug_wait_s:
+                    break
+                self._try_reopen()
+                continue
+            if not pending or time.monotonic() - start >= self.torque_off_s:
+                break
+        return TorqueOff(tuple(i for i in self._servo_ids if i not in pending), tuple(sorted(pending)))
+
+    def _confirm_off(self, pending: set[int]) -> None:
+        """Read torque_enable of the ``pending`` servos; drop the ones that read 0, write 0 again to the others."""
+        for i in sorted(pending):
+            try:
+                try:
+                    on = self.bus.read(i, ax.TORQUE_ENABLE)
+                except ServoError as exc:  # an alarmed servo still reports the value
+                    on = exc.value
+                if on == 0:
+                    pending.discard(i)
+                else:
+                    self.bus.write(i, ax.TORQUE_ENABLE, 0)
+            except (CommError, ServoError):
+                pass  # read again in the next round
+
+    def _try_reopen(self) -> None:
+        time.sleep(0.2)
+        try:
+            self.bus.reopen()
+        except PortError:
+            pass
+
     def move_to(self, dof: np.ndarray, seconds: float, period: float, *, sleep: bool = True) -> np.ndarray:
         """Move smoothly (linear in DoF space, one command per period) from the present pose;
         returns the state reached. Without ``sleep`` (a lockstep virtual robot, where each
@@ -163,9 +224,13 @@ class Robot:
         return state if not sleep else read()
 
     def _setup_read(self, dxl_id: int, field) -> int:
-        """A set-up read, no deadline: a lost reply is tried again, ``retries`` times, and a
-        servo reporting an alarm still gives its value."""
-        return self._patient(lambda: self._read(dxl_id, field, alarms_ok=True))
+        """A set-up read with the bus's patient retries; a servo reporting an alarm still gives its value."""
+        try:
+            return self.bus.read(dxl_id, field)
+        except ServoError as exc:
+            if exc.value is None:
+                raise
+            return exc.value
 
     def _patient(self, read):
         """Between episodes there is no deadline: a failed read is tried again, ``retries`` times."""

@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import os
 import signal
 import sys
 import time
@@ -39,8 +40,8 @@ from onboard.bfset import BFSet, grid_bfset
 from onboard.qlambda import QLambdaConfig
 from onboard.robot import cm5
 from onboard.robot.description import IRCalibration, RobotDescription, load_description
-from onboard.robot.protocol import LINK_BAUDS, CommError, DynamixelBus, PortError, ServoError
-from onboard.robot.robot import Robot
+from onboard.robot.protocol import LINK_BAUDS, TICK_RETRY, CommError, DynamixelBus, PortError, Retry, ServoError
+from onboard.robot.robot import Robot, TorqueOff
 from onboard.runlog import open_run_log
 from onboard.runtime.keys import OperatorKeys, legend
 from onboard.runtime.loop import DeadlineClock, TickTimes
@@ -72,7 +73,7 @@ class RunConfig:
     clock: str = "lockstep"  # the virtual robot's clock; real robots always run in real time
     wall_distance: float = 0.4  # m, the virtual robot's start in front of the wall
     pose_seconds: float = 2.0
-    latency_ms: float | None = None  # the SDK's LATENCY_TIMER: 1 ms for a real port, 50 for the virtual robot
+    latency_ms: float | None = None  # the adapter's latency; None: its FTDI latency_timer (sysfs), 0 on a pty
     watchdog_ticks: int = 3  # consecutive failed ticks before the run stops
     max_temperature: int = 65  # °C: a servo this hot pauses learning (the AX-12 shuts down at 70)
     max_overloads_in_row: int = 3  # episodes in a row that an overload ends before their first action: the run stops
@@ -124,6 +125,7 @@ class Runner:
         self.overloaded = False  # the last episode ended by a servo overload
         self.stuck_in_row = 0  # episodes in a row that a servo overload ended before their first action was done
         self.live = out.isatty() if hasattr(out, "isatty") else False
+        self._torque_off: TorqueOff | None = None  # the last verified torque-off
 
     def say(self, text: str) -> None:
         print(text, file=self.out, flush=True)
@@ -146,7 +148,8 @@ class Runner:
             return EXIT_OK
         except RunFault as exc:
             self.say(f"stopped: {exc}")
-            self.say(f"torque is off; fix the cause, then continue with `onboard run --resume {self.log.path}`")
+            self.say(f"{self.safe_torque_off().describe()}; fix the cause, then continue with "
+                     f"`onboard run --resume {self.log.path}`")
             return EXIT_FAULT
         except (CommError, PortError, ServoError) as exc:  # outside an episode (set-up, initial pose)
             self.fault(exc)
@@ -167,19 +170,26 @@ class Runner:
                      "will run late; set the adapter's latency_timer to 1, lower the servos' return delay time, or use a "
                      "USB2Dynamixel/U2D2 at 1 Mbps")
 
-    def safe_torque_off(self) -> None:
-        for _ in range(3):  # best effort: the port may be gone
-            try:
-                self.robot.torque(False)
-                return
-            except (CommError, PortError, ServoError, OSError):
-                time.sleep(0.05)
+    def safe_torque_off(self) -> TorqueOff:
+        """Torque off, verified servo by servo (waiting for a re-plugged port); says so once
+        when the port has to come back, and names the servos that did not confirm."""
+        gone = not os.path.exists(self.robot.bus.port_name)
+        if gone and self._torque_off is not None and not self._torque_off.ok:
+            return self._torque_off  # waited for it already: once is enough
+        if gone:
+            self.say(f"the port {self.robot.bus.port_name} vanished: plug the cable back in within "
+                     f"{self.robot.replug_wait_s:.0f} s to switch the torque off, or switch the robot's power off")
+        self._torque_off = self.robot.torque_off()
+        if not self._torque_off.ok:
+            self.say(self._torque_off.describe())
+        return self._torque_off
 
     def fault(self, exc: Exception) -> None:
         self.say(f"fault: {exc}")
         self.log.write("fault", episode=self.agent.episode, error=type(exc).__name__, message=str(exc))
         self.checkpoint()
-        self.say(f"torque is off; fix the cause, then continue with `onboard run --resume {self.log.path}`")
+        self.say(f"{self.safe_torque_off().describe()}; fix the cause, then continue with "
+                 f"`onboard run --resume {self.log.path}`")
 
     def checkpoint(self) -> None:
         self.log.write("checkpoint", episode=self.agent.episode, agent=self.agent.state_dict())
@@ -213,6 +223,7 @@ class Runner:
         action_x, action_ir = x, []
         period = actions = failures = bus_errors = 0
         errors_before = robot.comm_errors  # every failed transaction, the retried ones too
+        stale_before = robot.stale_replies
         action_reward = ret = 0.0
         end = fault = ""
         while not end:
@@ -273,7 +284,8 @@ class Runner:
         agent.end_episode(action_reward, x, terminal=end in TERMINAL_ENDS)
         summary = times.summary()
         self.log.write("episode", index=agent.episode - 1, ret=ret, steps=actions + 1, duration=t, end_reason=end,
-                       fault=fault, alpha=alpha, tau=tau, ir_start=ir_start, bus_errors=bus_errors, timing=summary,
+                       fault=fault, alpha=alpha, tau=tau, ir_start=ir_start, bus_errors=bus_errors,
+                       stale_replies=robot.stale_replies - stale_before, timing=summary,
                        temperatures=dict(self.temperatures))
         self.checkpoint()
         self.say(f"\repisode {agent.episode - 1}: return {ret:7.3f}, {actions + 1} actions, {t:5.1f} s, "
@@ -426,25 +438,16 @@ def run(cfg: RunConfig, out: TextIO = sys.stderr) -> int:
             return _run_on(port, cfg, description, agent, log, keys, out, operator)
 
 
-def _latency_ms(cfg: RunConfig) -> float:
-    """The SDK's LATENCY_TIMER, which sets the packet timeout of a reply that does not come."""
-    if cfg.latency_ms is not None:
-        return cfg.latency_ms
-    if cfg.port is None:
-        # On a pty the SDK busy-polls while the emulated bus and its physics share the CPU, and in
-        # lockstep a read after a sync write waits for a physics period: allow ~100 ms timeouts there.
-        return 50.0
-    # An FTDI adapter set to latency_timer 1; the USB-serial adapter of a CM-5's cable is often
-    # another chip whose buffering cannot be set: keep the SDK's own 16 ms there.
-    return 16.0 if cfg.link == "cm5" else 1.0
-
-
 def _run_on(port: str, cfg: RunConfig, description: RobotDescription, agent: Agent, log: formats.LogWriter,
             keys: OperatorKeys, out: TextIO, operator=None) -> int:
     if cfg.link == "cm5":
         print(f"link: CM-5/CM-510 on {port} at {cfg.baud} baud; entering pass-through, which needs the controller "
               f"in manage mode ({cm5.MANAGE_MODE_STEPS}); only a power cycle leaves pass-through", file=out, flush=True)
-    with DynamixelBus(port, cfg.baud, latency_ms=_latency_ms(cfg), link=cfg.link,
+    # On the lockstep virtual robot nothing is real time: long packet timeouts, and a tick's
+    # read is tried again whatever the time it took.
+    lockstep = cfg.port is None and cfg.clock == "lockstep"
+    with DynamixelBus(port, cfg.baud, latency_ms=cfg.latency_ms, link=cfg.link, lockstep=lockstep,
                       probe_ids=(description.servo_ids[0], description.ir_sensor_id)) as bus:
-        return Runner(cfg, description, Robot(bus, description), agent, log, keys, out, operator).run()
-
+        print(f"link: {bus.timing.describe()}", file=out, flush=True)
+        robot = Robot(bus, description, tick_retry=Retry(TICK_RETRY.attempts) if lockstep else TICK_RETRY)
+        return Runner(cfg, description, robot, agent, log, keys, out, operator).run()

@@ -115,11 +115,11 @@ Clients
   * SYNC_WRITE and broadcast packets have no status, so ``txPacket`` returns before the
     bus has read them: observe their effects (table values, ``on_tick``) only after a
     round trip (any PING or READ), which the bus serves strictly after them.
-  * dynamixel_sdk busy-polls the port while it waits. With the client in the bus's process,
-    the serving thread needs the GIL from that loop: the median is unaffected, the tail
-    grows by up to a switch interval (5 ms) now and then; a loaded machine adds more. The
-    SDK's default packet timeout (34 ms) absorbs this; much lower ones get spurious
-    COMM_RX_TIMEOUTs under load.
+  * dynamixel_sdk's own PortHandler busy-polls the port while it waits (onboard's bus layer
+    waits in select instead). With such a client in the bus's process, the serving thread
+    needs the GIL from that loop: the tail grows by up to a switch interval (5 ms) now and
+    then; a loaded machine adds more, so short packet timeouts get spurious COMM_RX_TIMEOUTs
+    under load.
   * A virtual CM-5 (:mod:`sim.bioloid.cm5`) may stand in front: it is a client of the pty
     like any other, at 1 Mbps, and relays to its own pty at 57 600 baud.
   * ``measure_read_round_trip(path, id, n)`` gives the median 2-byte read through
@@ -130,7 +130,9 @@ Locks and threads
     present values concurrently); never while sleeping or calling ``on_tick``.
   * Faults (:class:`sim.bioloid.faults.Faults`) are read per packet: silent devices are off
     the bus (neither execute nor answer), a status may be dropped (after execution) or sent
-    with a wrong checksum, and ``extra_latency_s`` delays it.
+    with a wrong checksum, ``extra_latency_s`` delays it, and a late one (``late_status``,
+    ``late_next``) is sent ``late_by_s`` after its time from a timer thread while the bus
+    serves the next packets, so it reaches the client in the middle of a later transaction.
 """
 from __future__ import annotations
 
@@ -281,6 +283,7 @@ class EmulatedBus:
         self._wake_r = self._wake_w = -1
         self._halt = False
         self._bus_free_at = 0.0
+        self._write_lock = threading.Lock()
         self.packets = 0  # instruction packets seen (good checksum), for tests and benchmarks
 
     # ----------------------------------------------------------------- lifecycle
@@ -518,6 +521,9 @@ class EmulatedBus:
             wire = (n_in + len(status)) * 10.0 / bps if self.wire_time else 0.0
             start = max(t_rx, self._bus_free_at)
             deadline = start + wire + delay * RETURN_DELAY_UNIT_S + faults.extra_latency_s
+            if faults.late():  # on the wire in time, held on the way to the client: the bus goes on
+                self._deliver_late(bytes(status), deadline + faults.late_by_s)
+                continue
             sleep_until(deadline, lambda: self._halt)
             if self._halt:
                 return
@@ -525,9 +531,22 @@ class EmulatedBus:
             self._bus_free_at = time.perf_counter()
             n_in = 0  # a second answer (duplicate IDs) follows the first on the wire
 
+    def _deliver_late(self, status: bytes, when: float) -> None:
+        """Send ``status`` at ``when`` from a timer thread (``faults.late_status``)."""
+        master = self._master
+
+        def send() -> None:
+            if not self._halt and self._master == master:  # not after a stop or an unplug
+                self._write_out(status)
+
+        timer = threading.Timer(max(0.0, when - time.perf_counter()), send)
+        timer.daemon = True
+        timer.start()
+
     def _write_out(self, data: bytes) -> None:
         try:
-            os.write(self._master, data)
+            with self._write_lock:  # the serving thread and late deliveries
+                os.write(self._master, data)
         except BlockingIOError:
             log.debug("emulated bus: pty buffer full, status packet lost")
         except OSError as exc:

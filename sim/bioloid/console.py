@@ -6,7 +6,8 @@ virtual IR sensor's calibration (``ir-calibration {json}``). Commands read from 
 input, one per line::
 
     unplug | plug                      pull / reconnect the cable (same device path)
-    faults drop=0.1,corrupt=0.05,latency=0.002,silent=3+7   (faults none: clear)
+    faults drop=0.1,corrupt=0.05,latency=0.002,late=0.1,late_next=1,late_by=0.05,silent=3+7
+                                       (faults none: clear; late: replies that come after the timeout)
     overheat ID on|off  |  overload ID on|off
     place DISTANCE_M                   put the AX-S1's face that far from the wall (IR calibration)
     carry                              put the robot back at its start in front of the wall
@@ -27,7 +28,7 @@ import signal
 import sys
 import threading
 
-from sim.bioloid.faults import Faults
+from sim.bioloid.faults import SWITCHABLE, Faults
 from sim.bioloid.robots import IR_CALIBRATION
 from sim.bioloid.server import VirtualBioloid
 
@@ -45,7 +46,7 @@ def _apply(robot: VirtualBioloid, line: str) -> str | None:
         return f"plugged back at {robot.port}"
     if command == "faults" and len(args) == 1:
         new = Faults() if args[0] == "none" else Faults.from_spec(args[0])
-        for name in ("drop_status", "corrupt_checksum", "extra_latency_s", "silent_ids"):
+        for name in SWITCHABLE:
             setattr(robot.faults, name, getattr(new, name))
         return f"faults: {robot.faults}"
     if command in ("overheat", "overload") and len(args) == 2 and args[1] in ("on", "off"):
