@@ -291,6 +291,11 @@ class DynamixelBus:
         detail = getattr(exc, "strerror", None) or exc
         return PortError(f"{self.port_name}: {detail}; the port vanished (cable unplugged?): plug it back in")
 
+    def _require_open(self) -> None:
+        """PortError while the port is closed (it vanished, and has not been reopened yet)."""
+        if not self._open:
+            raise PortError(f"{self.port_name}: not open (the port vanished; plug the cable back in)")
+
     def _failed(self, what: str, result: int) -> CommError | PortError:
         """The error of a failed try: PortError when the port has vanished meanwhile."""
         self._port.is_using = False
@@ -303,6 +308,7 @@ class DynamixelBus:
 
         Status packets of another ID, or of another length than ``n_data`` data bytes, are
         stale or foreign: discarded and counted; the wait goes on to the same deadline."""
+        self._require_open()
         request = [0xFF, 0xFF, dxl_id, len(params) + 2, instruction, *params, 0]
         try:
             result = self._packet.txPacket(self._port, request)  # flushes the input, sets the checksum
@@ -374,6 +380,7 @@ class DynamixelBus:
             raise ServoError(dxl_id, error)
 
     def _send_only(self, dxl_id: int, instruction: int, params: Sequence[int]) -> None:
+        self._require_open()
         request = [0xFF, 0xFF, dxl_id, len(params) + 2, instruction, *params, 0]
         sent = time.perf_counter()
         try:
@@ -389,6 +396,7 @@ class DynamixelBus:
     def sync_write(self, field: Field, values: Mapping[int, int]) -> None:
         """One SYNC_WRITE packet of ``field`` for several servos (no replies; the SDK's
         ``txPacket`` flushes the input buffer first, as for every request)."""
+        self._require_open()
         address, size = field
         sent = time.perf_counter()
         group = sdk.GroupSyncWrite(self._port, self._packet, address, size)

@@ -648,15 +648,23 @@ def test_pause_key_holds_the_pose_and_resumes(vb, tmp_path):
 
 # ---------------------------------------------------------------------------------- 3. faults
 def test_unplugged_cable_ends_the_episode_as_fault_and_resume_continues(vb, tmp_path):
+    """Issue 15: unplugged mid-episode, the run waits for the cable to come back and then
+    switches the torque off, verified servo by servo (it used to say "torque is off" while
+    servos still held torque after the re-plug)."""
     path = tmp_path / "unplug.msgpack"
     with Session(vb, path, _cfg(episodes=2, max_episode_seconds=3.0)) as s:
         s.wait_sim(1.0)
         vb.bus.unplug()
+        s.wait_text("vanished: plug the cable back in")
+        assert _table_torque(vb) == [1] * 18  # the servos heard nothing yet
+        vb.bus.plug()
         assert s.join() == run.EXIT_FAULT
     out = s.out.getvalue()
-    assert "--resume" in out and "torque is off" in out
+    assert "--resume" in out and "torque is off (every servo confirmed it)" in out
+    assert _table_torque(vb) == [0] * 18
     offs = s.robot.offs()
-    assert offs and offs[0].in_episode and not any(c.ok for c in offs)  # tried at once; the port was gone
+    assert offs and offs[0].in_episode and not offs[0].ok  # tried at once; the port was gone ...
+    assert any(c.ok for c in offs)  # ... and again once it was back
     contents = formats.read_log(path)
     assert contents.complete, contents.problem
     episodes = _check_returns(contents, VIRTUAL_A, VIRTUAL_B, gain=1.0)
@@ -665,7 +673,6 @@ def test_unplugged_cable_ends_the_episode_as_fault_and_resume_continues(vb, tmp_
     assert contents.records[-1]["type"] == "checkpoint" and contents.records[-1]["episode"] == 1
     before = len(contents.records)
 
-    vb.bus.plug()
     previous = signal.getsignal(signal.SIGTERM)
     try:  # the real resume path; with a port the loop is paced at 10 Hz, so keep it short
         rc = run.run(run.RunConfig(resume=str(path), port=vb.port, auto_start=True, episodes=2,
@@ -683,6 +690,20 @@ def test_unplugged_cable_ends_the_episode_as_fault_and_resume_continues(vb, tmp_
     tail = formats.LogContents(contents.header, contents.records[before:], True, 0, None)
     _check_returns(tail, shipped.a, shipped.b, gain=1.0)
     _check_checkpoints_follow_episodes(contents)
+
+
+def test_a_cable_that_stays_unplugged_is_not_reported_as_torque_off(vb, tmp_path):
+    path = tmp_path / "gone.msgpack"
+    with Session(vb, path, _cfg(episodes=1, max_episode_seconds=3.0)) as s:
+        s.robot.replug_wait_s = 0.5
+        s.wait_sim(1.0)
+        vb.bus.unplug()
+        assert s.join() == run.EXIT_FAULT
+    out = s.out.getvalue()
+    assert "torque is NOT confirmed off for servo(s) " + ", ".join(map(str, SERVO_IDS)) in out
+    assert "switch the robot's power off" in out and "torque is off (" not in out
+    vb.bus.plug()
+    assert _table_torque(vb) == [1] * 18  # it was right not to claim it
 
 
 def test_corrupt_packets_and_a_briefly_silent_servo_are_retried_and_counted(vb, tmp_path):
