@@ -28,15 +28,18 @@ class SimulatorMissing(RuntimeError):
 class VirtualRobotProcess:
     """``with VirtualRobotProcess("king-spider") as port: ...`` (the port path); the virtual
     IR sensor's calibration is in ``ir_calibration`` once started. With ``controller="cm5"``
-    the port is a virtual CM-5's serial cable (57 600 baud, manage mode at start)."""
+    the port is a virtual CM-5's serial cable (57 600 baud, manage mode at start); ``faults``
+    switches the bus's faults on from power-on (``drop=0.02,corrupt=0.01``)."""
 
     def __init__(self, robot: str, *, clock: str = "lockstep", control_period: float = 0.1,
-                 wall_distance: float = 0.4, seed: int = 0, controller: str | None = None,
+                 wall_distance: float = 0.4, seed: int = 0, controller: str | None = None, faults: str | None = None,
                  startup_timeout: float = 60.0) -> None:
         self.args = ["--robot", robot, "--clock", clock, "--control-period", str(control_period),
                      "--wall-distance", str(wall_distance), "--seed", str(seed)]
         if controller:
             self.args += ["--controller", controller]
+        if faults:  # the bus's faults from power-on (sim.bioloid.faults syntax), e.g. for a soak
+            self.args += ["--faults", faults]
         self.startup_timeout = startup_timeout
         self.process: subprocess.Popen | None = None
         self.port = ""
