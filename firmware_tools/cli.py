@@ -648,7 +648,7 @@ def build_parser() -> argparse.ArgumentParser:
     common.add_argument("--latency-ms", type=float,
                         help="the USB adapter's latency in ms (default: an FTDI's latency_timer from sysfs, 16 for "
                              "another USB-serial chip, 0 for a pty); the packet timeout is the wire time + return "
-                             "delay + 2×this + 3 ms (15 ms on a pty); every transaction is tried up to 10 times")
+                             "delay + 2×this + 3 ms (25 ms on a pty); every transaction is tried 10 times and for at least 1 s")
     common.add_argument("--scan-latency-ms", type=float,
                         help=f"adapter latency assumed while sweeping IDs (default {SCAN_LATENCY_MS['direct']:g}: "
                              "≈6 ms per "

@@ -13,7 +13,8 @@ request therefore (1) starts on an empty input buffer (the SDK's ``txPacket`` fl
 (2) accepts only a status whose ID and, for a read, length match the request; any other is
 discarded and counted in ``stale_replies`` (a stale reply of the very same ID and length, to a
 retry of the same read, carries the same field a few ms older: it is taken), and (3) is tried
-again on a lost or corrupt reply, ``Retry.attempts`` times within ``Retry.budget_s``; every
+again on a lost or corrupt reply, as its :class:`Retry` allows (a tick's: 3 tries within 50 ms;
+set-up's and the tools': 10 tries and at least a second); every
 failed try is counted in ``comm_errors``. The same holds through a CM-5 (it relays the same
 packets). The SDK's ``txRxPacket`` cannot do (2): it takes any status of the right ID, and
 its ``read*TxRx`` index the data before checking its length (an IndexError on a late ping
@@ -29,9 +30,10 @@ Packet timeouts come from the link (:class:`TimeoutPolicy`): both packets' wire 
 port's baud rate, the servos' return delay, twice the USB adapter's latency (an FTDI holds
 received bytes up to its ``latency_timer``, read from sysfs; other USB-serial chips are
 assumed to hold them 16 ms, dynamixel_sdk's figure; a pty holds nothing), the CM-5's relay
-and a margin for the operating system. On the virtual robot's lockstep clock the reply to a
-read after a sync write waits for a physics period: nothing there is real time, so the margin
-is 2 s, which no scheduling delay reaches.
+and a margin for the operating system: 3 ms on a serial port, 25 ms on a pty (the device is
+an emulator, a process that a busy machine may not schedule for a while). On the virtual
+robot's lockstep clock the reply to a read after a sync write waits for a physics period:
+nothing there is real time, so the margin is 2 s, which no scheduling delay reaches.
 
 Links (``link``): ``direct``, a USB2Dynamixel/U2D2 on the AX bus (1 Mbps by default), or
 ``cm5``, the kit's CM-5/CM-510 in pass-through mode (57 600 baud by default;
@@ -67,7 +69,7 @@ STATUS_BYTES = 6  # FF FF ID LEN ERR CHK, without parameters
 MAX_RETURN_DELAY_US = 508  # return_delay_time 254 × 2 µs: what a servo not yet read may take
 UNKNOWN_USB_LATENCY_S = 0.016  # a USB-serial chip whose buffering is unknown: dynamixel_sdk's LATENCY_TIMER
 CM5_RELAY_S = 0.002  # the controller's store-and-forward, both ways
-SYSTEM_MARGIN_S = {"serial": 0.003, "pty": 0.015, "lockstep": 2.0}  # scheduling slack on top of the link
+SYSTEM_MARGIN_S = {"serial": 0.003, "pty": 0.025, "lockstep": 2.0}  # scheduling slack on top of the link
 
 
 class PortError(RuntimeError):
@@ -96,15 +98,25 @@ class ServoError(RuntimeError):
 
 @dataclass(frozen=True)
 class Retry:
-    """How often a transaction is tried: ``attempts`` times, and no new try once ``budget_s``
-    has passed since the first (None: no time limit beyond attempts × packet timeout)."""
+    """How often a transaction is tried: ``attempts`` times, and more while less than
+    ``patience_s`` has passed since the first try (an emulator the machine does not schedule
+    for a while); never a new try once ``budget_s`` has passed (None: no such limit). The
+    total is bounded: max(attempts × timeout, patience_s + timeout)."""
 
     attempts: int
     budget_s: float | None = None
+    patience_s: float = 0.0
+
+    def again(self, attempt: int, elapsed: float) -> bool:
+        """Whether try ``attempt`` + 1 may follow ``attempt`` failed ones, ``elapsed`` s after the first."""
+        if self.budget_s is not None and elapsed >= self.budget_s:
+            return False
+        return attempt < self.attempts or elapsed < self.patience_s
 
 
-SETUP_RETRY = Retry(attempts=10)  # set-up and tools: 0.2¹⁰ ≈ 1e-7 with 20 % of the replies lost
-TICK_RETRY = Retry(attempts=3, budget_s=0.05)  # a tick's read: half the 10 Hz period at most
+# set-up and tools: 0.2¹⁰ ≈ 1e-7 with 20 % of the replies lost, and a second of patience
+SETUP_RETRY = Retry(attempts=10, patience_s=1.0)
+TICK_RETRY = Retry(attempts=3, budget_s=0.05)  # a tick's read on a serial port: half the 10 Hz period at most
 SWEEP_RETRY = Retry(attempts=1)  # a scan's sweep of IDs: later passes try the silent ones again
 
 
@@ -132,6 +144,7 @@ class TimeoutPolicy:
     margin_s: float
     relay_s: float = 0.0  # a CM-5's store-and-forward
     return_delay_s: float = MAX_RETURN_DELAY_US * 1e-6
+    device: str = "serial"  # a key of SYSTEM_MARGIN_S: serial, pty (an emulator) or lockstep (its lockstep clock)
 
     @classmethod
     def for_link(cls, port: str, baud: int, link: str = "direct", *, latency_ms: float | None = None,
@@ -140,15 +153,22 @@ class TimeoutPolicy:
         latency, adapter = adapter_latency(port)
         if latency_ms is not None:
             latency, adapter = latency_ms / 1e3, "given"
-        pty = os.path.realpath(port).startswith("/dev/pts/")
-        margin = SYSTEM_MARGIN_S["lockstep" if lockstep else "pty" if pty else "serial"]
-        return cls(baud, latency, adapter, margin, CM5_RELAY_S if link == "cm5" else 0.0)
+        device = "lockstep" if lockstep else "pty" if os.path.realpath(port).startswith("/dev/pts/") else "serial"
+        return cls(baud, latency, adapter, SYSTEM_MARGIN_S[device], CM5_RELAY_S if link == "cm5" else 0.0, device=device)
 
     def timeout_s(self, request_bytes: int, reply_bytes: int) -> float:
         wire = (request_bytes + reply_bytes) * 10.0 / self.baud  # 8N1, half duplex: both packets
         if self.relay_s:  # behind a CM-5 both packets cross the AX bus at 1 Mbps too
             wire += (request_bytes + reply_bytes) * 10.0 / LINK_BAUDS["direct"]
         return wire + self.return_delay_s + 2 * self.adapter_latency_s + self.relay_s + self.margin_s
+
+    def tick_retry(self, period: float) -> Retry:
+        """The retries of a control tick's read: within half the period on a serial port; a
+        whole period on a pty, whose emulator a busy machine may leave waiting longer than a
+        packet timeout (a late tick then, not a lost one); in lockstep only the tries count."""
+        if self.device == "lockstep":
+            return Retry(TICK_RETRY.attempts)
+        return Retry(TICK_RETRY.attempts, period if self.device == "pty" else 0.5 * period)
 
     def describe(self) -> str:
         read = self.timeout_s(8, 8)
@@ -309,6 +329,7 @@ class DynamixelBus:
         Status packets of another ID, or of another length than ``n_data`` data bytes, are
         stale or foreign: discarded and counted; the wait goes on to the same deadline."""
         self._require_open()
+        self._port.is_using = False  # a transaction cut short (Ctrl-C) leaves it set; one thread uses the port
         request = [0xFF, 0xFF, dxl_id, len(params) + 2, instruction, *params, 0]
         try:
             result = self._packet.txPacket(self._port, request)  # flushes the input, sets the checksum
@@ -331,16 +352,16 @@ class DynamixelBus:
         """``_exchange`` tried again on a lost or corrupt reply, as ``retry`` (or the bus's) allows."""
         retry = retry or self.retry
         start = time.monotonic()
-        for attempt in range(1, retry.attempts + 1):
+        attempt = 0
+        while True:
+            attempt += 1
             try:
                 return self._exchange(dxl_id, instruction, params, n_data, what)
             except CommError as exc:
                 self.comm_errors += 1
                 self.corrupt_replies += exc.result == sdk.COMM_RX_CORRUPT
-                out_of_time = retry.budget_s is not None and time.monotonic() - start >= retry.budget_s
-                if attempt == retry.attempts or out_of_time:
+                if not retry.again(attempt, time.monotonic() - start):
                     raise
-        raise AssertionError("unreachable")
 
     def ping(self, dxl_id: int, *, retry: Retry | None = None) -> int | None:
         """The model number, or None when nothing answers at that ID (after every try)."""
@@ -381,6 +402,7 @@ class DynamixelBus:
 
     def _send_only(self, dxl_id: int, instruction: int, params: Sequence[int]) -> None:
         self._require_open()
+        self._port.is_using = False
         request = [0xFF, 0xFF, dxl_id, len(params) + 2, instruction, *params, 0]
         sent = time.perf_counter()
         try:
@@ -397,6 +419,7 @@ class DynamixelBus:
         """One SYNC_WRITE packet of ``field`` for several servos (no replies; the SDK's
         ``txPacket`` flushes the input buffer first, as for every request)."""
         self._require_open()
+        self._port.is_using = False
         address, size = field
         sent = time.perf_counter()
         group = sdk.GroupSyncWrite(self._port, self._packet, address, size)

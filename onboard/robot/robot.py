@@ -16,6 +16,7 @@ counted in ``comm_errors``; late or foreign replies discarded in ``stale_replies
 from __future__ import annotations
 
 import time
+from contextlib import contextmanager
 from dataclasses import dataclass
 
 import numpy as np
@@ -51,7 +52,6 @@ class TorqueOff:
 
 
 class Robot:
-    retries = 2  # extra attempts of a whole state read between episodes (each transaction has its own retries)
     torque_off_s = 5.0  # how long a torque-off goes on writing and reading back
     replug_wait_s = 30.0  # ... and waits for a vanished port to come back (a re-plugged cable)
 
@@ -210,7 +210,8 @@ class Robot:
         commands never queue up ahead of the physics."""
 
         def read():  # a servo's alarm does not hide where it is: the episode loop acts on alarms
-            return self._patient(lambda: self.read_state(alarms_ok=True))
+            with self.patient():
+                return self.read_state(alarms_ok=True)
 
         start = read()
         steps = max(1, int(round(seconds / period)))
@@ -232,11 +233,12 @@ class Robot:
                 raise
             return exc.value
 
-    def _patient(self, read):
-        """Between episodes there is no deadline: a failed read is tried again, ``retries`` times."""
-        for attempt in range(self.retries + 1):
-            try:
-                return read()
-            except CommError:
-                if attempt == self.retries:
-                    raise
+    @contextmanager
+    def patient(self):
+        """Reads in the block retry as set-up's do (between episodes there is no deadline)."""
+        tick_retry = self.tick_retry
+        self.tick_retry = self.bus.retry
+        try:
+            yield self
+        finally:
+            self.tick_retry = tick_retry

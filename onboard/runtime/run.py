@@ -40,7 +40,7 @@ from onboard.bfset import BFSet, grid_bfset
 from onboard.qlambda import QLambdaConfig
 from onboard.robot import cm5
 from onboard.robot.description import IRCalibration, RobotDescription, load_description
-from onboard.robot.protocol import LINK_BAUDS, TICK_RETRY, CommError, DynamixelBus, PortError, Retry, ServoError
+from onboard.robot.protocol import LINK_BAUDS, CommError, DynamixelBus, PortError, ServoError
 from onboard.robot.robot import Robot, TorqueOff
 from onboard.runlog import open_run_log
 from onboard.runtime.keys import OperatorKeys, legend
@@ -159,7 +159,8 @@ class Runner:
 
     def _check_cycle(self) -> None:
         """Time the tick's bus work, holding the present pose (torque is still off)."""
-        timing = self.robot.time_cycle(self.robot.read_state())
+        with self.robot.patient():  # a lost reply costs its retries, which the figures then show
+            timing = self.robot.time_cycle(self.robot.read_state())
         ms = {key: timing[f"{key}_us"] / 1e3 for key in ("reads_p50", "write_p50", "cycle_p50", "cycle_p99")}
         free, bus = timing["free_fraction_p50"], self.robot.bus
         self.say(f"link cycle ({bus.link}, {bus.baud} baud): sensed joints + IR {ms['reads_p50']:.1f} ms, sync write "
@@ -211,8 +212,9 @@ class Runner:
             robot.restore_torque_limits(self.max_torques)
         reward = CrawlReward(self.dt, self.description.reward_gain)
         distance = self.description.ir_calibration.distance
-        x = robot.read_state(alarms_ok=True)  # an alarm ends the episode at its first tick, like any other
-        ir_start = robot.read_ir()
+        with robot.patient():  # before the first tick: no deadline yet
+            x = robot.read_state(alarms_ok=True)  # an alarm ends the episode at its first tick, like any other
+            ir_start = robot.read_ir()
         reward(distance(ir_start))  # pre-warms the filter on the first reading
         self.clock.reset()
         times = TickTimes(period=self.dt)
@@ -444,10 +446,10 @@ def _run_on(port: str, cfg: RunConfig, description: RobotDescription, agent: Age
         print(f"link: CM-5/CM-510 on {port} at {cfg.baud} baud; entering pass-through, which needs the controller "
               f"in manage mode ({cm5.MANAGE_MODE_STEPS}); only a power cycle leaves pass-through", file=out, flush=True)
     # On the lockstep virtual robot nothing is real time: long packet timeouts, and a tick's
-    # read is tried again whatever the time it took.
+    # read is tried again whatever the time it took (TimeoutPolicy.tick_retry).
     lockstep = cfg.port is None and cfg.clock == "lockstep"
     with DynamixelBus(port, cfg.baud, latency_ms=cfg.latency_ms, link=cfg.link, lockstep=lockstep,
                       probe_ids=(description.servo_ids[0], description.ir_sensor_id)) as bus:
         print(f"link: {bus.timing.describe()}", file=out, flush=True)
-        robot = Robot(bus, description, tick_retry=Retry(TICK_RETRY.attempts) if lockstep else TICK_RETRY)
+        robot = Robot(bus, description, tick_retry=bus.timing.tick_retry(description.control_period))
         return Runner(cfg, description, robot, agent, log, keys, out, operator).run()

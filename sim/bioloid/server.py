@@ -38,6 +38,7 @@ CLOCKS = ("realtime", "lockstep")
 ROBOTS = ("king-spider", "dinosaur")
 CONTROLLERS = ("cm5", "cm5-manage-only")
 _REALTIME_CHUNK = 0.01  # s of simulated time per physics call in realtime mode
+_BUS_SHARE_S = 0.001  # realtime mode, physics behind the wall clock: the pause after each call, for the bus
 
 
 class VirtualBioloid:
@@ -118,6 +119,9 @@ class VirtualBioloid:
                     self.world.step(_REALTIME_CHUNK)
                     self._watch()
                 self.lag_s = max(self.lag_s, behind - _REALTIME_CHUNK)
+                # PyBullet holds the GIL for a whole step: a thread that catches up step after step
+                # would leave the bus's serving thread none, and the client's packets time out
+                self._stop.wait(_BUS_SHARE_S)
             else:
                 self._stop.wait(-behind)
 
