@@ -11,7 +11,7 @@ from contextlib import contextmanager
 
 from firmware_tools import fields as F
 from onboard.robot.protocol import (LINK_BAUDS, SWEEP_RETRY, SYSTEM_MARGIN_S, CommError, DynamixelBus, PortError,
-                                    ServoError)
+                                    Retry, ServoError)
 
 LINKS = tuple(LINK_BAUDS)
 CM5_RATE_WHY = ("the port speed is the controller's, and it talks to the servos at its own rate (1 Mbps in the "
@@ -76,6 +76,7 @@ class Link:
         self.bus = DynamixelBus(port, self.rate, latency_ms=latency_ms, link=link, probe_ids=probe_ids)
         self.alarms: dict[int, int] = {}
         self.models: dict[int, int] = {}
+        self._ping_retry: Retry | None = None  # a sweep's: one try per ID and pass
         self.corrupt_ids: set[int] = set()  # IDs that sent a corrupt reply and, at that ping, no good one
 
     def open(self) -> "Link":
@@ -98,14 +99,15 @@ class Link:
     def sweeping(self, latency_ms: float):
         """While the block runs, pings are a sweep over IDs: one try each, timed as if the
         adapter held replies ``latency_ms`` with the margin of a serial port (a missing ID
-        costs a few ms); later passes of the sweep try the silent IDs again."""
-        timing, retry = self.bus.timing, self.bus.retry
+        costs a few ms); later passes of the sweep try the silent IDs again. A device that
+        answers has its model read with the patient retries."""
+        timing = self.bus.timing
         self.bus.set_adapter_latency(latency_ms, SYSTEM_MARGIN_S["serial"])
-        self.bus.retry = SWEEP_RETRY
+        self._ping_retry = SWEEP_RETRY
         try:
             yield self
         finally:
-            self.bus.timing, self.bus.retry = timing, retry
+            self.bus.timing, self._ping_retry = timing, None
 
     @property
     def where(self) -> str:
@@ -125,7 +127,7 @@ class Link:
 
     def ping(self, dxl_id: int) -> int | None:
         try:
-            model = self.bus.ping(dxl_id)
+            model = self.bus.ping(dxl_id, retry=self._ping_retry)
         except ServoError as exc:
             model = self._servo_error(dxl_id, exc, "ping")
         except CommError:

@@ -364,14 +364,15 @@ class DynamixelBus:
                     raise
 
     def ping(self, dxl_id: int, *, retry: Retry | None = None) -> int | None:
-        """The model number, or None when nothing answers at that ID (after every try)."""
+        """The model number, or None when nothing answers at that ID (after every try that
+        ``retry`` allows; the model is read with the bus's own retries)."""
         try:
             _, error = self._transact(dxl_id, INST_PING, (), 0, f"servo {dxl_id}: ping", retry)
         except CommError as exc:
             if exc.result == sdk.COMM_RX_TIMEOUT:
                 return None
             raise
-        model = self._read_raw(dxl_id, ax.MODEL_NUMBER, retry)  # a ping's status carries no model
+        model = self._read_raw(dxl_id, ax.MODEL_NUMBER, None)  # it answered: read its model patiently
         if error:
             raise ServoError(dxl_id, error, model)
         return model

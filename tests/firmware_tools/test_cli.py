@@ -2,10 +2,14 @@
 from __future__ import annotations
 
 import io
+import re
 import time
+
+import pytest
 
 from firmware_tools import fields as F
 from firmware_tools.cli import latency_timer_check, main
+from sim.bioloid.faults import SWITCHABLE, Faults
 
 SERVOS = range(1, 19)
 
@@ -38,6 +42,20 @@ def test_scan_finds_servos_and_the_ax_s1(cli, no_torque):
         assert key in by_id[3]
     assert by_id[3]["baud"] == 1_000_000 and by_id[100]["cw_limit"] is None
     assert no_torque()
+
+
+@pytest.mark.parametrize("faults", ["drop=0.2", "corrupt=0.05", "late=0.2,late_by=0.05"])
+def test_scan_on_a_faulty_bus_finds_everything_and_counts_the_bad_replies(cli, vb, faults):
+    """Issue 15: with 5 % corrupt replies `scan` exited 3 and printed nothing. Faults from
+    power-on; late replies come 50 ms after the sweep's ≈ 6 ms timeout, in other IDs' pings."""
+    new = Faults.from_spec(faults + ",seed=2")
+    for name in SWITCHABLE:
+        setattr(vb.faults, name, getattr(new, name))
+    code, found, err = cli("scan", "--ids", "0-30,95-105", "--passes", "8", json_out=True)
+    assert code == 0, err
+    assert sorted(d["id"] for d in found) == sorted(SERVOS) + [100]
+    if "drop" not in faults:  # a lost reply is silence, not a bad reply; the count goes beside the JSON
+        assert re.search(r"[1-9]\d* bad replies \(corrupt, late or foreign\) discarded", err), err
 
 
 def test_scan_all_bauds_finds_a_moved_servo(cli, vb):

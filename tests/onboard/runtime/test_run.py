@@ -37,7 +37,7 @@ from onboard import formats  # noqa: E402
 from onboard.agent import Agent  # noqa: E402
 from onboard.robot import ax  # noqa: E402
 from onboard.robot.description import IRCalibration, RobotDescription, load_description  # noqa: E402
-from onboard.robot.protocol import CommError, DynamixelBus, ServoError  # noqa: E402
+from onboard.robot.protocol import CommError, DynamixelBus, Retry, ServoError  # noqa: E402
 from onboard.robot.robot import Robot  # noqa: E402
 from onboard.runtime import run  # noqa: E402
 from onboard.runtime.keys import OperatorKeys  # noqa: E402
@@ -704,6 +704,33 @@ def test_a_cable_that_stays_unplugged_is_not_reported_as_torque_off(vb, tmp_path
     assert "switch the robot's power off" in out and "torque is off (" not in out
     vb.bus.plug()
     assert _table_torque(vb) == [1] * 18  # it was right not to claim it
+
+
+@pytest.mark.parametrize("fault", ["drop_status", "corrupt_checksum"])
+def test_start_up_succeeds_with_lost_or_corrupt_replies_from_power_on(vb, tmp_path, fault):
+    """Issue 15: with 20 % of the replies lost, start-up always stopped at the ping or the
+    link-timing read. Here the whole set-up (pings, model, return-delay and max-torque reads,
+    torque on) and the verified torque-off run on that bus; no episode (episodes=0)."""
+    setattr(vb.faults, fault, 0.2 if fault == "drop_status" else 0.05)
+    with Session(vb, tmp_path / "startup.msgpack", _cfg(episodes=0)) as s:
+        assert s.join() == run.EXIT_OK, s.out.getvalue()
+    assert s.robot.comm_errors > 0  # the faults were met
+    setattr(vb.faults, fault, 0.0)
+    assert _table_torque(vb) == [0] * 18 and s.runner.max_torques == {i: 1023 for i in SERVO_IDS}
+
+
+def test_late_replies_during_episodes_are_dropped_and_counted_and_the_run_goes_on(vb, tmp_path):
+    """3 % of the status packets come 0.3 s late, past the packet timeout (≈ 0.13 s here), in
+    the middle of later transactions: the reads are retried, the late packets discarded."""
+    vb.faults.late_status, vb.faults.late_by_s, vb.faults.seed = 0.03, 0.3, 4
+    path = tmp_path / "late.msgpack"
+    s = Session(vb, path, _cfg(episodes=2, max_episode_seconds=2.0))
+    s.robot.tick_retry = Retry(3)  # as onboard run's in lockstep: tries, no time budget
+    with s:
+        assert s.join() == run.EXIT_OK, s.out.getvalue()
+    contents, episodes = _check_in_process_log(path)
+    assert [e["end_reason"] for e in episodes] == ["time-limit"] * 2
+    assert sum(e["stale_replies"] for e in episodes) > 0 and sum(e["bus_errors"] for e in episodes) > 0
 
 
 def test_corrupt_packets_and_a_briefly_silent_servo_are_retried_and_counted(vb, tmp_path):

@@ -11,7 +11,7 @@ included), stale replies discarded, and run-ending faults. Target: 0 run-ending 
 tick later than 20 ms.
 
     nice -n 19 python tests/onboard/runtime/test_soak.py --minutes 20     # the full soak
-    pytest tests/onboard/runtime/test_soak.py                             # one minute, in the suite
+    pytest tests/onboard/runtime/test_soak.py                             # 1.5 minutes, in the suite
 
 The test asserts only what does not depend on the machine's speed: no run-ending fault, ticks
 were run, and the faults were met (bus errors counted). Timing figures are printed, never
@@ -37,6 +37,7 @@ from onboard.runtime.virtual import VirtualRobotProcess
 ROOT = Path(__file__).resolve().parents[3]
 FAULTS = "drop=0.02,corrupt=0.01,latency=0.002"
 EPISODE_S = 20.0  # short episodes: the one a SIGTERM cuts off loses little
+SHORT_MINUTES, SHORT_EPISODE_S = 1.5, 5.0  # the suite's version (start-up, numba's compile included, can take 30 s)
 LATE_LIMIT_MS = 20.0
 
 
@@ -44,10 +45,10 @@ def _burners(n: int) -> list[subprocess.Popen]:
     return [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(n)]
 
 
-def _onboard_run(port: str, log_dir: Path, resume: Path | None, stderr) -> subprocess.Popen:
+def _onboard_run(port: str, log_dir: Path, resume: Path | None, episode_s: float, stderr) -> subprocess.Popen:
     args = ["--resume", str(resume)] if resume else []
     return subprocess.Popen([sys.executable, "-m", "onboard.cli", "run", "--port", port, "--robot", "king-spider",
-                             "--auto-start", "--episodes", "1000000", "--max-episode-seconds", str(EPISODE_S),
+                             "--auto-start", "--episodes", "1000000", "--max-episode-seconds", str(episode_s),
                              "--log-dir", str(log_dir), *args], cwd=ROOT, stdin=subprocess.DEVNULL,
                             stdout=subprocess.DEVNULL, stderr=stderr)
 
@@ -62,7 +63,8 @@ def _stop(proc: subprocess.Popen) -> int:
     return proc.wait()
 
 
-def soak(minutes: float, *, faults: str = FAULTS, burners: int = 2, work_dir: Path | None = None) -> dict:
+def soak(minutes: float, *, faults: str = FAULTS, burners: int = 2, episode_s: float = EPISODE_S,
+         work_dir: Path | None = None) -> dict:
     """Run the soak; returns its report (see the module docstring)."""
     work = Path(work_dir or tempfile.mkdtemp(prefix="dcob-soak-"))
     log_dir = work / "logs"
@@ -75,7 +77,7 @@ def soak(minutes: float, *, faults: str = FAULTS, burners: int = 2, work_dir: Pa
                 open(work / "run.stderr", "w") as stderr:
             log: Path | None = None
             while time.monotonic() < deadline:
-                proc = _onboard_run(port, log_dir, log, stderr)
+                proc = _onboard_run(port, log_dir, log, episode_s, stderr)
                 while proc.poll() is None and time.monotonic() < deadline:
                     time.sleep(0.5)
                 exits.append(_stop(proc))
@@ -125,7 +127,7 @@ def _median(values: list[float]) -> float | None:
 @pytest.mark.skipif(sys.platform != "linux", reason="the virtual robot's bus is a Linux pty")
 def test_a_short_soak_has_no_run_ending_fault(tmp_path):
     pytest.importorskip("pybullet")
-    report = soak(1.0, work_dir=tmp_path)
+    report = soak(SHORT_MINUTES, episode_s=SHORT_EPISODE_S, work_dir=tmp_path)
     print(json.dumps(report, indent=1))
     assert report["episodes"] >= 1 and report["ticks"] > 0, (tmp_path / "run.stderr").read_text()
     assert report["run_ending_faults"] == 0, (tmp_path / "run.stderr").read_text()
