@@ -102,18 +102,16 @@ def open_link(args, baud: float | None = None) -> Link:
 
 
 def torque_off(link: Link, ids) -> None:
-    """Best effort on every ID: one that fails must not keep the others on. Each gets a second
-    try, because a transaction cut by Ctrl-C leaves the port busy for the next one (the bus
-    layer clears that as it fails) and a reply can be lost."""
+    """Best effort on every ID: one that fails must not keep the others on. Each write waits
+    for its status (the servo's confirmation) and is retried by the bus layer when the reply
+    is lost, late or corrupt."""
     for i in ids:
         if "torque_enable" not in F.table_for(link.models.get(i, F.AX12_MODEL)):
             continue
-        for _ in range(2):
-            try:
-                link.write(i, "torque_enable", 0)
-                break
-            except DeviceError:
-                pass
+        try:
+            link.write(i, "torque_enable", 0)
+        except DeviceError:
+            pass
 
 
 def go_to(link: Link, dxl_id: int, goal: int, *, timeout: float, tolerance: int) -> int:

@@ -141,9 +141,7 @@ class Link:
 
     def require(self, dxl_id: int) -> int:
         """The model of ``dxl_id``; DeviceError when it does not answer."""
-        model = self.ping(dxl_id)
-        if model is None:
-            model = self.ping(dxl_id)  # one retry: a reply lost to load
+        model = self.ping(dxl_id)  # the bus layer's retries: a reply lost to load is tried again
         if model is None:
             raise DeviceError(f"servo {dxl_id} does not answer on {self.where}; check its power and cable, "
                               f"or find it with {self.scan_hint}")

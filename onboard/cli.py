@@ -32,8 +32,8 @@ def _run(args: argparse.Namespace) -> int:
     try:
         return run(config)
     except KeyboardInterrupt:
-        print("\nonboard run: interrupted; torque is off, the log keeps every complete episode (--resume LOG "
-              "continues)", file=sys.stderr)
+        print("\nonboard run: interrupted; the log keeps every complete episode (--resume LOG continues)",
+              file=sys.stderr)
         return 130
     except (MissingDevices, PortError) as exc:  # the robot is not reachable (PortError: opening the port)
         print(f"onboard run: {exc}", file=sys.stderr)

@@ -154,6 +154,9 @@ class Runner:
         except (CommError, PortError, ServoError) as exc:  # outside an episode (set-up, initial pose)
             self.fault(exc)
             return EXIT_FAULT
+        except KeyboardInterrupt:  # Ctrl-C, SIGTERM: say what the torque-off achieved before leaving
+            self.say(self.safe_torque_off().describe())
+            raise
         finally:
             self.safe_torque_off()
 
@@ -342,7 +345,8 @@ class Runner:
 
     def _cool_down(self) -> str:
         hot = {i: c for i, c in self.temperatures.items() if c >= self.cfg.max_temperature}
-        self.say(f"servo(s) {hot} at or above {self.cfg.max_temperature} °C: torque is off so they can cool")
+        self.say(f"servo(s) {hot} at or above {self.cfg.max_temperature} °C, so that they can cool: "
+                 f"{self.safe_torque_off().describe()}")
         if self.cfg.auto_start:
             raise RunFault(f"overheating servos {sorted(hot)}; let them cool, then --resume")
         self.say("press [s] when they have cooled down to continue")
