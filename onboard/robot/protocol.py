@@ -118,6 +118,7 @@ class Retry:
 SETUP_RETRY = Retry(attempts=10, patience_s=1.0)
 TICK_RETRY = Retry(attempts=3, budget_s=0.05)  # a tick's read on a serial port: half the 10 Hz period at most
 SWEEP_RETRY = Retry(attempts=1)  # a scan's sweep of IDs: later passes try the silent ones again
+PTY_TICK_PATIENCE_S = 1.0  # a tick's read on a pty (an emulator): how long it waits for a busy machine
 
 
 def adapter_latency(port: str, sysfs: Path = SYSFS_USB_SERIAL) -> tuple[float, str]:
@@ -163,12 +164,15 @@ class TimeoutPolicy:
         return wire + self.return_delay_s + 2 * self.adapter_latency_s + self.relay_s + self.margin_s
 
     def tick_retry(self, period: float) -> Retry:
-        """The retries of a control tick's read: within half the period on a serial port; a
-        whole period on a pty, whose emulator a busy machine may leave waiting longer than a
-        packet timeout (a late tick then, not a lost one); in lockstep only the tries count."""
+        """The retries of a control tick's read: within half the period on a serial port; on a
+        pty, whose emulator a busy machine may leave unscheduled for longer than a period, for
+        at least ``PTY_TICK_PATIENCE_S`` (a late tick then, not a lost one: only an emulator
+        silent for three such waits ends the run); in lockstep only the tries count."""
         if self.device == "lockstep":
             return Retry(TICK_RETRY.attempts)
-        return Retry(TICK_RETRY.attempts, period if self.device == "pty" else 0.5 * period)
+        if self.device == "pty":
+            return Retry(TICK_RETRY.attempts, patience_s=PTY_TICK_PATIENCE_S)
+        return Retry(TICK_RETRY.attempts, 0.5 * period)
 
     def describe(self) -> str:
         read = self.timeout_s(8, 8)
