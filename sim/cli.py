@@ -121,7 +121,8 @@ def build_parser() -> argparse.ArgumentParser:
     bioloid.add_argument("--wall-distance", type=float, default=0.4,
                          help="distance from the IR sensor to the wall in metres (default: 0.4)")
     bioloid.add_argument("--faults", metavar="SPEC",
-                         help="faults at start, e.g. drop=0.1,corrupt=0.05,latency=0.002,silent=3+7")
+                         help="faults at start, e.g. drop=0.1,corrupt=0.05,latency=0.002,silent=3+7; late=P (or "
+                              "late_next=N) sends replies late_by seconds (default 0.1) late, past the client's timeout")
     bioloid.add_argument("--seed", type=int, default=0, help="seed of the sensor noise and faults (default: 0)")
     bioloid.add_argument("--link-dir", help="directory for the stable device link (default: a new temporary one)")
     bioloid.add_argument("--controller", choices=("cm5", "cm5-manage-only"),
