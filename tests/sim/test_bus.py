@@ -540,6 +540,21 @@ def test_faults_from_spec():
             Faults.from_spec(bad)
 
 
+def test_late_reply_faults_from_spec_and_the_late_reply_itself(small):
+    f = Faults.from_spec("late=0.25,late_next=2,late_by=0.05")
+    assert (f.late_status, f.late_next, f.late_by_s) == (0.25, 2, 0.05) and Faults.from_spec(str(f)) == f
+    for bad, words in [("late=1.5", "probability"), ("late_next=-1", ">= 0"), ("late_by=-0.1", ">= 0"),
+                       ("late_next=x", "an integer")]:
+        with pytest.raises(ValueError, match=words):
+            Faults.from_spec(bad)
+    small.faults.late_by_s, small.faults.late_next = 0.2, 1  # past the SDK's 34 ms timeout
+    assert small.ph.ping(small.port, 1)[1] == COMM_RX_TIMEOUT  # its status is still to come ...
+    small.port.is_using = False
+    time.sleep(0.3)
+    assert small.port.getBytesAvailable() == 6  # ... and came later: one 6-byte status
+    assert small.ph.ping(small.port, 1)[1] == COMM_SUCCESS and small.faults.late_next == 0
+
+
 def test_faults_are_repeatable_with_a_seed(tmp_path):
     outcomes = []
     for _ in range(2):
