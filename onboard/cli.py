@@ -102,7 +102,7 @@ def _on_the_robot(command: str, call, interrupted: str) -> int:
     try:
         return call()
     except KeyboardInterrupt:
-        print(f"\n{command}: interrupted; torque is off, {interrupted}", file=sys.stderr)
+        print(f"\n{command}: interrupted; {interrupted}", file=sys.stderr)
         return 130
     except (MissingDevices, PortError) as exc:  # the robot is not reachable (PortError: opening the port)
         print(f"{command}: {exc}", file=sys.stderr)

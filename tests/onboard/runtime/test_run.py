@@ -37,7 +37,7 @@ from onboard import formats  # noqa: E402
 from onboard.agent import Agent  # noqa: E402
 from onboard.robot import ax  # noqa: E402
 from onboard.robot.description import IRCalibration, RobotDescription, load_description  # noqa: E402
-from onboard.robot.protocol import CommError, DynamixelBus, ServoError  # noqa: E402
+from onboard.robot.protocol import CommError, DynamixelBus, Retry, ServoError  # noqa: E402
 from onboard.robot.robot import Robot  # noqa: E402
 from onboard.runtime import run  # noqa: E402
 from onboard.runtime.keys import OperatorKeys  # noqa: E402
@@ -648,15 +648,23 @@ def test_pause_key_holds_the_pose_and_resumes(vb, tmp_path):
 
 # ---------------------------------------------------------------------------------- 3. faults
 def test_unplugged_cable_ends_the_episode_as_fault_and_resume_continues(vb, tmp_path):
+    """Issue 15: unplugged mid-episode, the run waits for the cable to come back and then
+    switches the torque off, verified servo by servo (it used to say "torque is off" while
+    servos still held torque after the re-plug)."""
     path = tmp_path / "unplug.msgpack"
     with Session(vb, path, _cfg(episodes=2, max_episode_seconds=3.0)) as s:
         s.wait_sim(1.0)
         vb.bus.unplug()
+        s.wait_text("vanished: plug the cable back in")
+        assert _table_torque(vb) == [1] * 18  # the servos heard nothing yet
+        vb.bus.plug()
         assert s.join() == run.EXIT_FAULT
     out = s.out.getvalue()
-    assert "--resume" in out and "torque is off" in out
+    assert "--resume" in out and "torque is off (every servo confirmed it)" in out
+    assert _table_torque(vb) == [0] * 18
     offs = s.robot.offs()
-    assert offs and offs[0].in_episode and not any(c.ok for c in offs)  # tried at once; the port was gone
+    assert offs and offs[0].in_episode and not offs[0].ok  # tried at once; the port was gone ...
+    assert any(c.ok for c in offs)  # ... and again once it was back
     contents = formats.read_log(path)
     assert contents.complete, contents.problem
     episodes = _check_returns(contents, VIRTUAL_A, VIRTUAL_B, gain=1.0)
@@ -665,7 +673,6 @@ def test_unplugged_cable_ends_the_episode_as_fault_and_resume_continues(vb, tmp_
     assert contents.records[-1]["type"] == "checkpoint" and contents.records[-1]["episode"] == 1
     before = len(contents.records)
 
-    vb.bus.plug()
     previous = signal.getsignal(signal.SIGTERM)
     try:  # the real resume path; with a port the loop is paced at 10 Hz, so keep it short
         rc = run.run(run.RunConfig(resume=str(path), port=vb.port, auto_start=True, episodes=2,
@@ -683,6 +690,47 @@ def test_unplugged_cable_ends_the_episode_as_fault_and_resume_continues(vb, tmp_
     tail = formats.LogContents(contents.header, contents.records[before:], True, 0, None)
     _check_returns(tail, shipped.a, shipped.b, gain=1.0)
     _check_checkpoints_follow_episodes(contents)
+
+
+def test_a_cable_that_stays_unplugged_is_not_reported_as_torque_off(vb, tmp_path):
+    path = tmp_path / "gone.msgpack"
+    with Session(vb, path, _cfg(episodes=1, max_episode_seconds=3.0)) as s:
+        s.robot.replug_wait_s = 0.5
+        s.wait_sim(1.0)
+        vb.bus.unplug()
+        assert s.join() == run.EXIT_FAULT
+    out = s.out.getvalue()
+    assert "torque is NOT confirmed off for servo(s) " + ", ".join(map(str, SERVO_IDS)) in out
+    assert "switch the robot's power off" in out and "torque is off (" not in out
+    vb.bus.plug()
+    assert _table_torque(vb) == [1] * 18  # it was right not to claim it
+
+
+@pytest.mark.parametrize("fault", ["drop_status", "corrupt_checksum"])
+def test_start_up_succeeds_with_lost_or_corrupt_replies_from_power_on(vb, tmp_path, fault):
+    """Issue 15: with 20 % of the replies lost, start-up always stopped at the ping or the
+    link-timing read. Here the whole set-up (pings, model, return-delay and max-torque reads,
+    torque on) and the verified torque-off run on that bus; no episode (episodes=0)."""
+    setattr(vb.faults, fault, 0.2 if fault == "drop_status" else 0.05)
+    with Session(vb, tmp_path / "startup.msgpack", _cfg(episodes=0)) as s:
+        assert s.join() == run.EXIT_OK, s.out.getvalue()
+    assert s.robot.comm_errors > 0  # the faults were met
+    setattr(vb.faults, fault, 0.0)
+    assert _table_torque(vb) == [0] * 18 and s.runner.max_torques == {i: 1023 for i in SERVO_IDS}
+
+
+def test_late_replies_during_episodes_are_dropped_and_counted_and_the_run_goes_on(vb, tmp_path):
+    """3 % of the status packets come 0.3 s late, past the packet timeout (≈ 0.13 s here), in
+    the middle of later transactions: the reads are retried, the late packets discarded."""
+    vb.faults.late_status, vb.faults.late_by_s, vb.faults.seed = 0.03, 0.3, 4
+    path = tmp_path / "late.msgpack"
+    s = Session(vb, path, _cfg(episodes=2, max_episode_seconds=2.0))
+    s.robot.tick_retry = Retry(3)  # as onboard run's in lockstep: tries, no time budget
+    with s:
+        assert s.join() == run.EXIT_OK, s.out.getvalue()
+    contents, episodes = _check_in_process_log(path)
+    assert [e["end_reason"] for e in episodes] == ["time-limit"] * 2
+    assert sum(e["stale_replies"] for e in episodes) > 0 and sum(e["bus_errors"] for e in episodes) > 0
 
 
 def test_corrupt_packets_and_a_briefly_silent_servo_are_retried_and_counted(vb, tmp_path):
