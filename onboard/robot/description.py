@@ -46,6 +46,13 @@ class IRCalibration:
         return self.a / (self.b + raw)
 
 
+# The default BF set of `onboard run` (SkyAI's files for the robots of Sect. 7.2): "wide" is the
+# King Spider's ngnet_q5_3b.dat, 3 per DoF at {-1.7, 0, 1.7} rad with sigma 0.5; "joint-limits" is the
+# Dinosaur's ngnet_z_q5_3.dat, 3 per DoF from the lower to the upper limit of the DoF's sensed servo,
+# sigma 0.375 of the spacing.
+BF_GRIDS = ("wide", "joint-limits")
+
+
 @dataclass(frozen=True)
 class RobotDescription:
     name: str
@@ -60,6 +67,7 @@ class RobotDescription:
     ir_calibration: IRCalibration
     servos: tuple[Servo, ...]
     operator_reports_falls: bool = False  # the task ends an episode with a penalty on a fall (Dinosaur)
+    bf_grid: str = "wide"  # the default BF set: "wide" or "joint-limits" (see BF_GRIDS)
 
     @property
     def servo_ids(self) -> tuple[int, ...]:
@@ -81,6 +89,11 @@ class RobotDescription:
         """Servo angles (rad, in ``servos`` order) for DoF values, clamped to the limits."""
         angles = np.array([0.0 if s.dof is None else s.gain * dof[s.dof] for s in self.servos])
         return np.clip(angles, self.min_rad, self.max_rad)
+
+    def sensed_limits(self) -> tuple[np.ndarray, np.ndarray]:
+        """The range of each DoF (low, high) that its sensed servo's angle limits allow."""
+        ends = np.array([sorted((s.min_rad / s.gain, s.max_rad / s.gain)) for s in map(self._servo, self.sensed_ids)])
+        return ends[:, 0], ends[:, 1]
 
     def observe(self, sensed_angles: np.ndarray) -> np.ndarray:
         """The state x: each sensed servo's angle divided by its gain (in ``sensed_ids`` order)."""
@@ -190,6 +203,9 @@ def parse_description(data: dict[str, Any], source: str) -> RobotDescription:
     ir_id = need(data, "ir_sensor_id", int)
     if ir_id in by_id:
         raise fail(f"ir_sensor_id {ir_id} is also a servo ID")
+    bf_grid = data.get("bf_grid", "wide")
+    if bf_grid not in BF_GRIDS:
+        raise fail(f"bf_grid must be one of {', '.join(map(repr, BF_GRIDS))}, got {bf_grid!r}")
     reports_falls = data.get("operator_reports_falls", False)
     if not isinstance(reports_falls, bool):
         raise fail(f"operator_reports_falls must be true or false, got {reports_falls!r}")
@@ -197,5 +213,5 @@ def parse_description(data: dict[str, Any], source: str) -> RobotDescription:
         name=str(need(data, "name", str)), source=source, control_period=control_period, ir_sensor_id=ir_id,
         reward_gain=float(need(data, "reward_gain", number)), intervals=intervals, dof_names=dof_names,
         sensed_ids=sensed, initial_dof=initial, ir_calibration=ir, servos=tuple(servos),
-        operator_reports_falls=reports_falls,
+        operator_reports_falls=reports_falls, bf_grid=bf_grid,
     )

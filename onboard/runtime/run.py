@@ -88,7 +88,15 @@ class RunFault(RuntimeError):
 
 
 def default_bfset(description: RobotDescription) -> BFSet:
+    """The BF set SkyAI used for the robot (``bf_grid`` of its description): 3 per DoF, either at
+    {−1.7, 0, 1.7} rad with σ 0.5 (the King Spider), or from the lower to the upper limit of each
+    DoF's sensed servo with σ 0.375 of the spacing (the Dinosaur, whose limits are narrow)."""
     n = description.n_dof
+    if description.bf_grid == "joint-limits":
+        low, high = description.sensed_limits()
+        return grid_bfset(low, high, [3] * n, state_indices=range(n), names=description.dof_names, state_dim=n,
+                          sigma=0.375 * (high - low) / 2,
+                          provenance={"method": "grid", "source": "SkyAI Bioloid Dinosaur file (ngnet_z_q5_3.dat)"})
     return grid_bfset([-1.7] * n, [1.7] * n, [3] * n, state_indices=range(n), names=description.dof_names,
                       state_dim=n, sigma=0.5, provenance={"method": "grid", "source": "SkyAI Bioloid 5-DoF file"})
 

@@ -417,14 +417,14 @@ def _king_spider() -> RobotModel:
 
 DINO_TORSO_SIZE = (0.12, 0.09, 0.06)
 DINO_HIP_Y = 0.045
-DINO_THIGH = 0.08
-DINO_SHANK = 0.08
+DINO_THIGH = 0.05
+DINO_SHANK = 0.05
 DINO_CROUCH = math.radians(20.0)
 DINO_FOOT_SIZE = (0.12, 0.075, 0.008)
 DINO_PAD_R = 0.006
-_DINO_LIMITS = {1: (-60, 60), 2: (-60, 60), 3: (-60, 60), 4: (-60, 60), 5: (-60, 60), 6: (-60, 60),
-                7: (-60, 60), 8: (-60, 60), 9: (-60, 60), 10: (-60, 60), 11: (-60, 60), 12: (-60, 60),
-                13: (-60, 60), 14: (-60, 60), 15: (-90, 90)}  # onboard/robot/dinosaur.toml
+_DINO_LIMITS = {1: (-60, 60), 2: (-90, 10), 3: (-30, 30), 4: (-30, 30), 5: (-80, 30), 6: (-30, 80),
+                7: (-10, 30), 8: (-30, 10), 9: (0, 35), 10: (-35, 0), 11: (-45, 0), 12: (0, 45),
+                13: (-90, 90), 14: (-90, 90), 15: (-90, 90)}  # onboard/robot/dinosaur.toml (SkyAI's z1.agent)
 
 
 def _dino_foot_shapes() -> list[_Shape]:
