@@ -224,7 +224,7 @@ class Runner:
         decision = agent.begin_episode(x)
         commanded = x
         t = action_start = 0.0
-        action_x, action_ir = x, []
+        action_x, action_ir, action_goals = x, [], []
         period = actions = failures = bus_errors = 0
         errors_before = robot.comm_errors  # every failed transaction, the retried ones too
         action_reward = ret = 0.0
@@ -258,19 +258,22 @@ class Runner:
                 break
             compute_start = time.perf_counter()
             if period >= decision.motion.n_periods:
-                self._log_action(t, action_start, action_x, decision, action_reward, action_ir)
+                self._log_action(t, action_start, action_x, decision, action_reward, action_ir, action_goals)
                 decision = agent.step(action_reward, x)
                 actions += 1
-                action_reward, period, action_start, action_x, action_ir = 0.0, 0, t, x, []
+                action_reward, period, action_start, action_x, action_ir, action_goals = 0.0, 0, t, x, [], []
             commanded = decision.motion.target(period, x)
             compute = time.perf_counter() - compute_start
             write_start = time.perf_counter()
+            sent = None
             try:
                 robot.command(commanded)
+                sent = commanded.tolist()
             except (PortError, ServoError) as exc:
                 end, fault = self._failure(exc), str(exc)
             except CommError:
                 pass  # counted by the robot; the next tick sends the goals again
+            action_goals.append(sent)
             times.add(late, compute, bus_time + time.perf_counter() - write_start)
             if not end:
                 end, fault = self._poll_health()
@@ -283,7 +286,7 @@ class Runner:
         if end == "fell":
             action_reward -= cfg.fall_penalty
             ret -= cfg.fall_penalty
-        self._log_action(t, action_start, action_x, decision, action_reward, action_ir)
+        self._log_action(t, action_start, action_x, decision, action_reward, action_ir, action_goals)
         agent.end_episode(action_reward, x, terminal=end in TERMINAL_ENDS)
         summary = times.summary()
         self.log.write("episode", index=agent.episode - 1, ret=ret, steps=actions + 1, duration=t, end_reason=end,
@@ -382,9 +385,13 @@ class Runner:
         self.clock.reset()
         return "" if typed == "pause" else typed
 
-    def _log_action(self, t: float, start: float, x, decision, reward: float, ir: list[int]) -> None:
+    def _log_action(self, t: float, start: float, x, decision, reward: float, ir: list[int],
+                    goals: list[list[float] | None]) -> None:
+        """``ir``: the IR readings of the action's ticks; ``goals``: the DoF targets each of its ticks
+        sent (None: the write failed). Read in order, an episode's ticks are reading, goals, reading,
+        goals, ..., reading: what ``sim replay`` needs to rebuild it on the virtual robot."""
         self.log.write("action", episode=self.agent.episode, t=start, x=x, action=decision.index, u=decision.u,
-                       R=reward, duration=t - start, ir=ir)
+                       R=reward, duration=t - start, ir=ir, goals=goals)
 
 
 def _interrupt(signum, frame) -> None:

@@ -51,6 +51,7 @@ from sim.humanoid.tasks import TASKS
 
 DRIFT_TOLERANCE = 1e-6  # max |x_replayed − x_logged| before a replay warns
 DEFAULT_FPS = 25.0
+BIOLOID_FPS = 10.0  # the virtual Bioloid advances one 0.1 s control tick at a time in lockstep
 VIEW_FPS = 20.0  # the GUI takes three calls of ≈16 ms a frame
 CAMERA = {"distance": 0.75, "yaw": 0.0, "pitch": -15.0}  # m, degrees: beside the robot, slightly above
 CAMERA_HEIGHT = 0.12  # m: the camera looks at the torso's x, y at this fixed height
@@ -214,8 +215,8 @@ def play(env, space, actions: list[dict[str, Any]], viewer: Viewer, fps: float) 
 
 
 # ------------------------------------------------------------------------------------ pictures
-def decorate(client: int, body: int) -> None:
-    """A checkered floor and colours per side, visual only: no collision shape, no physics."""
+def add_floor(client: int) -> None:
+    """A checkered floor of 0.1 m squares, visual only: no collision shape, no physics."""
     import pybullet as p
     import pybullet_data
 
@@ -228,6 +229,13 @@ def decorate(client: int, body: int) -> None:
     texture = p.loadTexture(os.path.join(pybullet_data.getDataPath(), "checker_blue.png"), physicsClientId=client)
     for tile in p.createMultiBody(0, -1, shape, batchPositions=tiles, physicsClientId=client):
         p.changeVisualShape(tile, -1, textureUniqueId=texture, physicsClientId=client)
+
+
+def decorate(client: int, body: int) -> None:
+    """The checkered floor and colours per side, visual only: no collision shape, no physics."""
+    import pybullet as p
+
+    add_floor(client)
     for link in range(-1, p.getNumJoints(body, physicsClientId=client)):
         name = "torso" if link < 0 else p.getJointInfo(body, link, physicsClientId=client)[12].decode()
         colour = _COLOURS.get(name) or _COLOURS[name.split("_")[0]]
@@ -238,25 +246,37 @@ def camera_target(torso: tuple[float, float, float]) -> tuple[float, float, floa
     return (torso[0], torso[1], CAMERA_HEIGHT)
 
 
+def _decorate_humanoid(world) -> None:
+    decorate(world.client, world.body)
+
+
+def _follow_humanoid(world) -> tuple[float, float, float]:
+    return camera_target(world.base()[0])
+
+
 class TinyCamera:
     """Headless images with PyBullet's TinyRenderer (≈28 ms per 320×240 frame, SPEC §3.1),
-    from a camera beside the robot that follows the torso."""
+    from a camera beside the robot that follows it: ``follow(world)`` is the point it looks
+    at, ``view`` its distance and angles, ``dress(world)`` adds the floor and colours at the
+    start (by default the humanoid's)."""
 
-    def __init__(self, width: int = 320, height: int = 240) -> None:
+    def __init__(self, width: int = 320, height: int = 240, *, follow=_follow_humanoid, dress=_decorate_humanoid,
+                 view: dict[str, float] = CAMERA) -> None:
         import pybullet as p
 
         self.width, self.height = width, height
+        self.follow, self.dress, self.view = follow, dress, view
         self._projection = p.computeProjectionMatrixFOV(45.0, width / height, 0.01, 20.0)
 
     def start(self, world) -> None:
-        decorate(world.client, world.body)
+        self.dress(world)
 
     def image(self, world) -> np.ndarray:
         """The current picture, (height, width, 3) uint8 RGB."""
         import pybullet as p
 
-        view = p.computeViewMatrixFromYawPitchRoll(camera_target(world.base()[0]), CAMERA["distance"], CAMERA["yaw"],
-                                                   CAMERA["pitch"], 0.0, 2)
+        v = self.view
+        view = p.computeViewMatrixFromYawPitchRoll(self.follow(world), v["distance"], v["yaw"], v["pitch"], 0.0, 2)
         _, _, rgba, _, _ = p.getCameraImage(self.width, self.height, view, self._projection,
                                             renderer=p.ER_TINY_RENDERER, flags=p.ER_NO_SEGMENTATION_MASK,
                                             physicsClientId=world.client)
@@ -363,15 +383,87 @@ def open_output(out: str, fps: float, size: tuple[int, int]):
         raise ReplayError(f"cannot write --out {out}: {exc.strerror or exc}") from None
 
 
-class _Recording:
-    def __init__(self, camera: TinyCamera, sink) -> None:
-        self.camera, self.sink = camera, sink
+class StripImage:
+    """Evenly spaced frames of an episode side by side, the time under each (the paper's Figs.
+    9, 15, 17): frame k is the first one shown at or after k·T/(n − 1), T the episode's length."""
+
+    GAP = 4  # px of white between frames
+    LABEL_HEIGHT = 22  # px of the band with the times
+
+    def __init__(self, path: Path, seconds: float, count: int) -> None:
+        self.image = _pillow()
+        if path.suffix.lower() != ".png":
+            raise ReplayError(f"--strip {path}: the strip is one PNG image; name a .png file")
+        path.parent.mkdir(parents=True, exist_ok=True)
+        open(path, "wb").close()  # fail now, not after the replay
+        self.path = path
+        self.times = [seconds * k / (count - 1) for k in range(count)]
+        self.frames: list[tuple[float, np.ndarray]] = []
+
+    def wants(self, t: float) -> bool:
+        return len(self.frames) < len(self.times) and t >= self.times[len(self.frames)] - 1e-9
+
+    def add(self, rgb: np.ndarray, t: float) -> None:
+        self.frames.append((t, rgb))
+
+    def close(self) -> None:
+        """Write the frames taken (fewer than asked when the replay ended early)."""
+        if not self.frames:
+            return
+        from PIL import ImageDraw
+
+        height, width = self.frames[0][1].shape[:2]
+        n = len(self.frames)
+        strip = self.image.new("RGB", (n * width + (n - 1) * self.GAP, height + self.LABEL_HEIGHT), "white")
+        draw = ImageDraw.Draw(strip)
+        for k, (t, rgb) in enumerate(self.frames):
+            left = k * (width + self.GAP)
+            strip.paste(self.image.fromarray(rgb), (left, 0))
+            label = f"{t:.1f} s"
+            box = draw.textbbox((0, 0), label)
+            draw.text((left + (width - (box[2] - box[0])) / 2, height + (self.LABEL_HEIGHT - (box[3] - box[1])) / 2 - 1),
+                      label, fill="black")
+        strip.save(self.path)
+
+
+class Recording:
+    """A viewer that renders a frame only when the video (every frame shown) or the strip wants it."""
+
+    def __init__(self, camera: TinyCamera, sink=None, strip: StripImage | None = None) -> None:
+        self.camera, self.sink, self.strip = camera, sink, strip
 
     def start(self, world) -> None:
         self.camera.start(world)
 
     def frame(self, world, t: float) -> None:
-        self.sink.add(self.camera.image(world))
+        for_strip = self.strip is not None and self.strip.wants(t)
+        if self.sink is None and not for_strip:
+            return
+        rgb = self.camera.image(world)
+        if self.sink is not None:
+            self.sink.add(rgb)
+        if for_strip:
+            self.strip.add(rgb, t)
+
+    def close(self) -> None:
+        for output in (self.sink, self.strip):
+            if output is not None:
+                output.close()
+
+
+class Paced:
+    """Passes on the frames at the first moment at or after each k/fps (a viewer shown every tick)."""
+
+    def __init__(self, viewer, fps: float) -> None:
+        self.viewer, self.fps, self.shown = viewer, fps, 0
+
+    def start(self, world) -> None:
+        self.viewer.start(world)
+
+    def frame(self, world, t: float) -> None:
+        if t >= self.shown / self.fps - 1e-9:
+            self.viewer.frame(world, t)
+            self.shown += 1
 
 
 # ------------------------------------------------------------------------------------ sim replay
@@ -392,29 +484,46 @@ def _size(text: str) -> tuple[int, int]:
     return width, height
 
 
+def _strip_count(text: str) -> int:
+    value = int(text)
+    if not 2 <= value <= 16:
+        raise argparse.ArgumentTypeError("must lie in [2, 16]")
+    return value
+
+
 def add_replay_arguments(parser: argparse.ArgumentParser) -> None:
     parser.description = textwrap.fill(
-        "Render one episode of a `sim run` log headless with PyBullet's TinyRenderer (about 30 ms a 320x240 frame), "
-        "as in Fig. 9 of the paper. The episode is rebuilt, not stored: from the reset, every logged action's "
-        "motion is run again; the physics is deterministic, and a replay whose states drift from the logged ones "
-        f"by more than {DRIFT_TOLERANCE:g} says so. The camera stands beside the robot and follows its torso. "
+        "Render one episode of a run log headless with PyBullet's TinyRenderer (about 30 ms a 320x240 frame), as in "
+        "Figs. 9, 15 and 17 of the paper: a `sim run` or `sim eval` log of the humanoid, or an `onboard run` or "
+        "`onboard eval` log of the virtual King Spider or Dinosaur. The episode is rebuilt, not stored. Humanoid: "
+        "from the reset, every logged action's motion is run again; the physics is deterministic, and a replay whose "
+        f"states drift from the logged ones by more than {DRIFT_TOLERANCE:g} says so. Bioloid: the virtual robot "
+        "is driven in lockstep with the logged goal positions, tick by tick, from the start of the run (the "
+        "episodes before the chosen one are run without pictures), and a replay whose IR readings differ from "
+        "the logged ones says so. The camera stands beside the robot and follows it (the Bioloid's wall in view). "
         "A log still being written, or cut off, replays as far as it goes.", _HELP_WIDTH)
     parser.epilog = textwrap.fill(
         "--out decides the format: NAME.gif (Pillow), NAME.mp4 (needs an ffmpeg on PATH) or a folder of numbered "
-        "PNGs (frame_00000.png ...; old frame_*.png in it are replaced).", _HELP_WIDTH) + (
+        "PNGs (frame_00000.png ...; old frame_*.png in it are replaced). --strip writes one PNG of evenly spaced "
+        "frames side by side with the time under each; give --out, --strip or both.", _HELP_WIDTH) + (
         "\n\nexamples:\n"
         "  sim replay logs/humanoid-5dof-grid-crawl-dcob-seed0-20250101T120000Z.msgpack --out motion.gif\n"
         "  sim replay LOG --episode 0 --out first.gif           # the first episode, before learning\n"
         "  sim replay LOG --out frames/ --fps 50 --size 640x480\n"
-        "  sim replay LOG --out motion.mp4")
+        "  sim replay LOG --strip strip.png --strip-frames 6   # one picture, as Fig. 9\n"
+        "  sim replay logs/king-spider-dcob-seed0-eval-20250101T120000Z.msgpack --out crawl.mp4 --strip crawl.png")
     parser.formatter_class = argparse.RawDescriptionHelpFormatter
-    parser.add_argument("log", help="a run log written by `sim run`")
+    parser.add_argument("log", help="a run log of `sim run`/`sim eval`, or of `onboard run`/`onboard eval` on the "
+                                    "virtual robot")
     parser.add_argument("--episode", type=int, metavar="N",
                         help="which episode (default: the last one whose actions the log holds)")
-    parser.add_argument("--out", required=True, metavar="PATH",
-                        help="motion.gif, motion.mp4 or a folder such as frames/")
-    parser.add_argument("--fps", type=_fps, default=DEFAULT_FPS,
-                        help=f"frames per simulated second (default: {DEFAULT_FPS:g})")
+    parser.add_argument("--out", metavar="PATH", help="motion.gif, motion.mp4 or a folder such as frames/")
+    parser.add_argument("--strip", metavar="PNG", help="one image of evenly spaced frames with their times")
+    parser.add_argument("--strip-frames", type=_strip_count, default=8, metavar="N",
+                        help="frames in the strip, 2-16 (default: 8)")
+    parser.add_argument("--fps", type=_fps, metavar="FPS",
+                        help=f"frames per simulated second (default: {DEFAULT_FPS:g} for the humanoid; the Bioloid's "
+                             f"{BIOLOID_FPS:g}, one per control tick, is also its most)")
     parser.add_argument("--size", type=_size, default=(320, 240), metavar="WxH",
                         help="image size in pixels (default: 320x240)")
     parser.set_defaults(func=cmd_replay)
@@ -434,28 +543,84 @@ def _report_playback(command: str, logged: LoggedEpisode, result: Playback) -> N
               "(the run was stopped there, or is still being written)", file=sys.stderr)
 
 
-def cmd_replay(args: argparse.Namespace) -> int:
+def _outputs(args: argparse.Namespace, fps: float, seconds: float, camera: TinyCamera) -> Recording:
+    strip = StripImage(Path(args.strip), seconds, args.strip_frames) if args.strip else None
+    return Recording(camera, open_output(args.out, fps, args.size) if args.out else None, strip)
+
+
+def _replay_humanoid(args: argparse.Namespace) -> tuple[str, Recording]:
+    logged = load_episode(args.log, args.episode)
+    for note in logged.notes:
+        print(f"sim replay: note: {note}", file=sys.stderr)
+    fps = args.fps or DEFAULT_FPS
+    env, space = rebuild(logged.header)
+    with env:
+        recording = _outputs(args, fps, sum(float(r.get("duration", 0.0)) for r in logged.actions),
+                             TinyCamera(*args.size))
+        try:
+            result = play(env, space, logged.actions, recording, fps)
+        finally:
+            recording.close()
+    _report_playback("sim replay", logged, result)
+    return (f"{result.frames} frames of episode {logged.episode} ({result.actions} actions, {result.seconds:.2f} s) "
+            f"at {fps:g} fps; max |x - logged x| {result.drift:.3g}"), recording
+
+
+def _replay_bioloid(args: argparse.Namespace) -> tuple[str, Recording]:
+    from sim.bioloid import replay as bioloid
+
+    fps = args.fps or BIOLOID_FPS
+    if fps > BIOLOID_FPS:
+        raise ReplayError(f"--fps {fps:g}: the virtual Bioloid moves one control tick at a time, at most "
+                          f"{BIOLOID_FPS:g} frames a second")
+    logged = bioloid.load_bioloid_episode(args.log, args.episode)
+    for note in logged.notes:
+        print(f"sim replay: note: {note}", file=sys.stderr)
+    if len(logged.episodes) > 1:
+        print(f"sim replay: note: running the {len(logged.episodes) - 1} episode(s) before it first (the virtual robot "
+              "carries over from one episode to the next)", file=sys.stderr)
+    world, description = bioloid.build_world(logged)
+    with world:
+        camera = TinyCamera(*args.size, follow=bioloid.follow, dress=bioloid.decorate, view=bioloid.CAMERA)
+        recording = _outputs(args, fps, logged.seconds, camera)
+        try:
+            result = bioloid.play(logged, world, description, Paced(recording, fps))
+        finally:
+            recording.close()
+    bioloid.report("sim replay", logged, result)
+    same = "as logged" if not result.mismatches else f"{result.mismatches} of {result.readings} differ"
+    return (f"{result.frames} ticks of episode {logged.chosen.index} ({logged.chosen.end or 'cut off'}, "
+            f"{result.seconds:.1f} s) at {fps:g} fps; IR readings {same}"), recording
+
+
+def _is_onboard_log(path: str) -> bool:
+    from sim.bioloid.replay import is_onboard_log
+
     try:
-        logged = load_episode(args.log, args.episode)
-        for note in logged.notes:
-            print(f"sim replay: note: {note}", file=sys.stderr)
-        env, space = rebuild(logged.header)
-        with env:
-            sink = open_output(args.out, args.fps, args.size)
-            try:
-                result = play(env, space, logged.actions, _Recording(TinyCamera(*args.size), sink), args.fps)
-            finally:
-                sink.close()
-    except (ReplayError, FormatError) as exc:
+        return is_onboard_log(read_log(path).header)
+    except FormatError:
+        return False  # the humanoid path says what is wrong with the file
+
+
+def cmd_replay(args: argparse.Namespace) -> int:
+    from sim.bioloid.replay import BioloidReplayError
+
+    if not (args.out or args.strip):
+        print("sim replay: give --out (a .gif, an .mp4 or a folder), --strip (a .png) or both", file=sys.stderr)
+        return 2
+    try:
+        summary, recording = (_replay_bioloid if _is_onboard_log(args.log) else _replay_humanoid)(args)
+    except (ReplayError, BioloidReplayError, FormatError) as exc:
         print(f"sim replay: {exc}", file=sys.stderr)
         return 1
     except OSError as exc:
-        print(f"sim replay: cannot write --out {args.out}: {exc.strerror or exc}", file=sys.stderr)
+        print(f"sim replay: cannot write {args.out or args.strip}: {exc.strerror or exc}", file=sys.stderr)
         return 1
-    _report_playback("sim replay", logged, result)
     width, height = args.size
-    print(f"{args.out}: {result.frames} frames of episode {logged.episode} ({result.actions} actions, "
-          f"{result.seconds:.2f} s) at {args.fps:g} fps, {width}x{height}; max |x - logged x| {result.drift:.3g}")
+    print(f"{args.out or args.strip}: {summary}, {width}x{height}")
+    if recording.strip is not None:
+        times = ", ".join(f"{t:.1f}" for t, _ in recording.strip.frames)
+        print(f"{args.strip}: {len(recording.strip.frames)} frames side by side, at {times} s")
     return 0
 
 
