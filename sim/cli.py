@@ -36,7 +36,7 @@ def _bioloid(args: argparse.Namespace) -> int:
         print(f"sim bioloid: --faults: {exc}", file=sys.stderr)
         return 2
     return serve(args.robot, args.clock, args.control_period, args.wall_distance, faults, args.seed, args.link_dir,
-                 controller=args.controller)
+                 controller=args.controller, gui=args.gui)
 
 
 def _bench(args: argparse.Namespace) -> int:
@@ -115,7 +115,8 @@ def build_parser() -> argparse.ArgumentParser:
         formatter_class=argparse.RawDescriptionHelpFormatter,
         epilog="examples:\n  sim bioloid --robot king-spider --clock realtime\n"
                "  sim bioloid --clock lockstep --faults drop=0.05,silent=13\n"
-               "  sim bioloid --controller cm5        # open the printed path with --link cm5 (57600 baud)",
+               "  sim bioloid --controller cm5        # open the printed path with --link cm5 (57600 baud)\n"
+               "  sim bioloid --gui --clock realtime  # watch it in the PyBullet GUI (needs a display)",
     )
     bioloid.add_argument("--robot", choices=("king-spider", "dinosaur"), default="king-spider",
                          help="which robot (default: king-spider)")
@@ -129,6 +130,9 @@ def build_parser() -> argparse.ArgumentParser:
     bioloid.add_argument("--faults", metavar="SPEC",
                          help="faults at start, e.g. drop=0.1,corrupt=0.05,latency=0.002,silent=3+7")
     bioloid.add_argument("--seed", type=int, default=0, help="seed of the sensor noise and faults (default: 0)")
+    bioloid.add_argument("--gui", action="store_true",
+                         help="show the robot live in the PyBullet GUI (needs a display: $DISPLAY; without one it "
+                              "says so and exits 2); closing the window stops it")
     bioloid.add_argument("--link-dir", help="directory for the stable device link (default: a new temporary one)")
     bioloid.add_argument("--controller", choices=("cm5", "cm5-manage-only"),
                          help="put a virtual CM-5 in front of the bus: it starts in manage mode, enters pass-through "

@@ -74,8 +74,74 @@ def _emit(line: str) -> None:
         print(line, flush=True)
 
 
+class GuiMirror:
+    """The robot live in the PyBullet GUI: a kinematic copy in a GUI client of its own, posed from
+    the simulated world (whose client stays DIRECT) about 20 times a second, the camera beside it."""
+
+    FRAME_S = 0.05
+
+    def __init__(self, world, connection: int | None = None) -> None:
+        """``connection``: PyBullet's GUI (default), or DIRECT for a check without a display."""
+        import types
+
+        import pybullet as p
+
+        from sim.bioloid.replay import CAMERA, decorate
+        from sim.bioloid.world import WALL_HALF_EXTENTS
+
+        self.client = p.connect(p.GUI if connection is None else connection)
+        if self.client < 0:
+            raise RuntimeError("the PyBullet GUI did not open")
+        c = self.client
+        p.configureDebugVisualizer(p.COV_ENABLE_GUI, 0, physicsClientId=c)
+        p.configureDebugVisualizer(p.COV_ENABLE_RENDERING, 0, physicsClientId=c)  # build the scene without drawing
+        self.body = p.loadURDF(str(world.robot.urdf_path), physicsClientId=c)
+        wall = p.createMultiBody(0, p.createCollisionShape(p.GEOM_BOX, halfExtents=WALL_HALF_EXTENTS, physicsClientId=c),
+                                 basePosition=world.wall_position(), physicsClientId=c)
+        decorate(types.SimpleNamespace(client=c, body=self.body, wall=wall))
+        p.configureDebugVisualizer(p.COV_ENABLE_RENDERING, 1, physicsClientId=c)
+        self.camera = CAMERA
+
+    def close(self) -> None:
+        import pybullet as p
+
+        if p.isConnected(self.client):
+            p.disconnect(self.client)
+
+    def show(self, world) -> bool:
+        """Pose the copy as the world is now; False once the window has been closed."""
+        import pybullet as p
+
+        from sim.bioloid.replay import follow
+
+        c = self.client
+        if not p.isConnected(c):
+            return False
+        position, orientation = world.base_pose()
+        joints, angles = world.joint_pose()
+        try:
+            p.resetBasePositionAndOrientation(self.body, position.tolist(), orientation.tolist(), physicsClientId=c)
+            p.resetJointStatesMultiDof(self.body, joints, [[q] for q in angles], physicsClientId=c)
+            p.resetDebugVisualizerCamera(self.camera["distance"], self.camera["yaw"], self.camera["pitch"],
+                                         follow(world), physicsClientId=c)
+        except p.error:  # the window was closed between the check and the calls
+            return False
+        return True
+
+
+def gui_problem() -> str | None:
+    """Why ``--gui`` cannot show the robot here (no display), or None."""
+    from sim.humanoid.replay import display_problem
+
+    return display_problem()
+
+
 def serve(robot_name: str, clock: str, control_period: float, wall_distance: float, faults: Faults, seed: int,
-          link_dir: str | None, controller: str | None = None) -> int:
+          link_dir: str | None, controller: str | None = None, gui: bool = False) -> int:
+    if gui and (problem := gui_problem()):
+        print(f"sim bioloid: --gui needs a display ({problem}); run without --gui, or render a logged episode "
+              "headless with `sim replay LOG --out motion.gif`", file=sys.stderr)
+        return 2
     done = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: done.set())
     with VirtualBioloid(robot_name, clock=clock, control_period=control_period, wall_distance=wall_distance,
@@ -109,7 +175,12 @@ def serve(robot_name: str, clock: str, control_period: float, wall_distance: flo
 
         threading.Thread(target=watch_parent, daemon=True).start()
         try:
-            done.wait()
+            if gui:  # the main thread draws; closing the window stops the robot like 'quit'
+                mirror = GuiMirror(robot.world)
+                while not done.wait(GuiMirror.FRAME_S) and mirror.show(robot.world):
+                    pass
+            else:
+                done.wait()
         except KeyboardInterrupt:
             pass
     return 0

@@ -293,6 +293,15 @@ class BioloidWorld:
         """Distance (m) from the AX-S1 face centre to the wall plane (negative: through it)."""
         return float(self.wall_x - self.sensor_pose()[0][0])
 
+    def joint_pose(self) -> tuple[list[int], list[float]]:
+        """The URDF joint indices of the servos and their present angles (rad), in servo order:
+        what a copy of the robot (a GUI mirror) is posed with."""
+        return list(self._joints), [float(q) for q in self._q]
+
+    def wall_position(self) -> list[float]:
+        """The centre of the wall's box (m)."""
+        return self._wall_centre()
+
     def joint_angles(self) -> dict[int, float]:
         """Present joint angle (rad) per servo ID (the physics' value, not the quantised table)."""
         return {dxl_id: float(q) for dxl_id, q in zip(self.robot.servo_ids, self._q)}

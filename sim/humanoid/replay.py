@@ -30,6 +30,7 @@ from __future__ import annotations
 import argparse
 import ctypes
 import ctypes.util
+import math
 import os
 import shutil
 import subprocess
@@ -544,7 +545,9 @@ def _report_playback(command: str, logged: LoggedEpisode, result: Playback) -> N
 
 
 def _outputs(args: argparse.Namespace, fps: float, seconds: float, camera: TinyCamera) -> Recording:
-    strip = StripImage(Path(args.strip), seconds, args.strip_frames) if args.strip else None
+    """The video and the strip asked for; the strip spans the frames at ``fps`` up to the last one."""
+    shown = math.floor(seconds * fps + 1e-6) / fps
+    strip = StripImage(Path(args.strip), shown, args.strip_frames) if args.strip else None
     return Recording(camera, open_output(args.out, fps, args.size) if args.out else None, strip)
 
 
@@ -563,7 +566,7 @@ def _replay_humanoid(args: argparse.Namespace) -> tuple[str, Recording]:
             recording.close()
     _report_playback("sim replay", logged, result)
     return (f"{result.frames} frames of episode {logged.episode} ({result.actions} actions, {result.seconds:.2f} s) "
-            f"at {fps:g} fps; max |x - logged x| {result.drift:.3g}"), recording
+            f"at {fps:g} fps, {args.size[0]}x{args.size[1]}; max |x - logged x| {result.drift:.3g}"), recording
 
 
 def _replay_bioloid(args: argparse.Namespace) -> tuple[str, Recording]:
@@ -590,7 +593,7 @@ def _replay_bioloid(args: argparse.Namespace) -> tuple[str, Recording]:
     bioloid.report("sim replay", logged, result)
     same = "as logged" if not result.mismatches else f"{result.mismatches} of {result.readings} differ"
     return (f"{result.frames} ticks of episode {logged.chosen.index} ({logged.chosen.end or 'cut off'}, "
-            f"{result.seconds:.1f} s) at {fps:g} fps; IR readings {same}"), recording
+            f"{result.seconds:.1f} s) at {fps:g} fps, {args.size[0]}x{args.size[1]}; IR readings {same}"), recording
 
 
 def _is_onboard_log(path: str) -> bool:
@@ -616,8 +619,7 @@ def cmd_replay(args: argparse.Namespace) -> int:
     except OSError as exc:
         print(f"sim replay: cannot write {args.out or args.strip}: {exc.strerror or exc}", file=sys.stderr)
         return 1
-    width, height = args.size
-    print(f"{args.out or args.strip}: {summary}, {width}x{height}")
+    print(f"{args.out or args.strip}: {summary}")
     if recording.strip is not None:
         times = ", ".join(f"{t:.1f}" for t, _ in recording.strip.frames)
         print(f"{args.strip}: {len(recording.strip.frames)} frames side by side, at {times} s")

@@ -234,12 +234,40 @@ def test_mp4_without_ffmpeg(log_path, tmp_path, monkeypatch, capsys):
 
 
 @pytest.mark.parametrize("argv", [["--fps", "0"], ["--fps", "500"], ["--size", "320"], ["--size", "8x8"],
-                                  ["--episode", "last"], []])
+                                  ["--episode", "last"], ["--strip-frames", "1"], ["--strip-frames", "17"]])
 def test_replay_arguments_are_checked(argv, capsys):
-    base = ["log.msgpack"] + ([] if argv == [] else ["--out", "m.gif"])
     with pytest.raises(SystemExit) as exc:
-        parse(replay.add_replay_arguments, base + argv)
+        parse(replay.add_replay_arguments, ["log.msgpack", "--out", "m.gif"] + argv)
     assert exc.value.code == 2
+
+
+def test_replay_needs_an_out_or_a_strip(log_path, capsys):
+    assert run_replay([str(log_path)]) == 2
+    assert capsys.readouterr().err.strip() == ("sim replay: give --out (a .gif, an .mp4 or a folder), --strip (a .png) "
+                                               "or both")
+
+
+def test_strip_of_evenly_spaced_frames_with_their_times(log_path, tmp_path, capsys):
+    strip = tmp_path / "strip.png"
+    assert run_replay([str(log_path), "--strip", str(strip), "--strip-frames", "6", "--size", "96x72"]) == 0
+    image = np.asarray(PIL.open(strip))
+    gap, band = replay.StripImage.GAP, replay.StripImage.LABEL_HEIGHT
+    assert image.shape == (72 + band, 6 * 96 + 5 * gap, 3)
+    frames = [image[:72, k * (96 + gap):k * (96 + gap) + 96] for k in range(6)]
+    assert all(f.std() > 10 for f in frames)  # pictures, not blank
+    assert all(not np.array_equal(a, b) for a, b in zip(frames, frames[1:]))  # the robot moves
+    assert (image[72:, :, :] < 128).any()  # the times are written under the frames
+    last = capsys.readouterr().out.strip().splitlines()[-1]
+    shown = (expected_frames(episode_seconds(log_path, 1), 25) - 1) / 25  # the last frame at 25 fps
+    times = [float(v) for v in last.split(" at ")[1].removesuffix(" s").split(", ")]
+    assert last.startswith(f"{strip}: 6 frames side by side")
+    assert len(times) == 6 and times[0] == 0.0 and times[-1] == pytest.approx(shown, abs=0.051)
+    assert np.diff(times) == pytest.approx([shown / 5] * 5, abs=1 / 25 + 0.1)  # a frame at 25 fps, printed to 0.1
+
+
+def test_strip_must_be_a_png(log_path, tmp_path, capsys):
+    assert run_replay([str(log_path), "--strip", str(tmp_path / "strip.jpg")]) == 1
+    assert "name a .png file" in capsys.readouterr().err
 
 
 def test_help_has_examples():
