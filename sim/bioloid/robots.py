@@ -67,6 +67,19 @@ neck / tail yaws + = counter-clockwise seen from above. The legs have a built-in
 (``initial_dof = 0``) stands on flat feet (a plate on four corner pads) with bent knees, and the
 knees buckle when the torque is off.
 
+Dinosaur limits and legs (changed after the first learning runs, where DCOB fell in 80 of 80
+episodes): the angle limits are SkyAI's (``benchmarks/bioloid/m/cr/z1.agent``: hip roll ±30°,
+thigh [−80, 30]°, knee [−10, 30]°, foot roll [−45, 0]°, head [−90, 10]°, tail ±90°), except
+the ankles: SkyAI's [10, 45]° assume its mounting, while here 0 is a flat foot (a robot held
+at +10° fell over standing), so they are [0, 35]°, the same span. ID 1 (neck yaw here) keeps
+±60°; SkyAI holds its ID 1 at −90°, another mounting. Thigh and shank are 5 cm (they were
+8 cm, as long as the King Spider's femur + tibia, though the paper calls the Dinosaur's legs
+shorter). Measured: the 243 targets of the Dinosaur's BF grid (3 per DoF over the limits),
+each reached linearly in 0.6 s from the initial pose and held for 1 s, tipped the old robot
+over in 191 cases and this one in 149; with the old ±60° limits and the King Spider's BF grid,
+228 of 243 (in 1.2 s). Still a known gap: DCOB on this robot falls in every episode (3 runs ×
+80 episodes, mostly after one or two actions, many backwards), see the README.
+
 Masses: an AX-12 is 55 g (32 × 50 × 40 mm); each link carries the servo housings bolted to it
 plus its share of frames (the horn side belongs to the child link). The King Spider weighs
 1.82 kg, the Dinosaur 1.54 kg (:attr:`RobotModel.total_mass`).
