@@ -78,7 +78,8 @@ shorter). Measured: the 243 targets of the Dinosaur's BF grid (3 per DoF over th
 each reached linearly in 0.6 s from the initial pose and held for 1 s, tipped the old robot
 over in 191 cases and this one in 149; with the old ±60° limits and the King Spider's BF grid,
 228 of 243 (in 1.2 s). Still a known gap: DCOB on this robot falls in every episode (3 runs ×
-80 episodes, mostly after one or two actions, many backwards), see the README.
+80 episodes, mostly after one or two actions); random moves topple it, mostly backwards,
+without jumps (see the README).
 
 Masses: an AX-12 is 55 g (32 × 50 × 40 mm); each link carries the servo housings bolted to it
 plus its share of frames (the horn side belongs to the child link). The King Spider weighs
