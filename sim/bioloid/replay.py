@@ -73,10 +73,9 @@ class BioloidLog:
     def chosen(self) -> LoggedEpisode:
         return self.episodes[-1]
 
-    @property
-    def seconds(self) -> float:
-        """The chosen episode's length: one control period per tick."""
-        return len(self.chosen.goals) * float(self.header["run_config"].get("control_period", 0.1))
+    def seconds(self, control_period: float) -> float:
+        """The chosen episode from its first to its last reading (a control period a tick)."""
+        return max(0, len(self.chosen.readings) - 1) * control_period
 
 
 def _segments(records: list[dict[str, Any]]) -> list[list[LoggedEpisode]]:
@@ -182,7 +181,6 @@ class BioloidPlayback:
     mismatches: int  # readings that differ from the logged ones
     first_mismatch: int | None  # the tick of the first
     max_ir_error: int  # the largest |replayed − logged| raw IR
-    episodes_before: int  # run without pictures first
 
 
 def build_world(log: BioloidLog):
@@ -237,8 +235,7 @@ def play(log: BioloidLog, world, description, viewer) -> BioloidPlayback:
                 robot.command(np.asarray(episode.goals[tick], dtype=np.float64))
         overloaded = episode.end == "overload"
     chosen = log.chosen
-    return BioloidPlayback(frames, len(chosen.goals) * dt, len(chosen.goals), compared, mismatches, first, max_error,
-                           len(log.episodes) - 1)
+    return BioloidPlayback(frames, log.seconds(dt), len(chosen.goals), compared, mismatches, first, max_error)
 
 
 def report(command: str, log: BioloidLog, result: BioloidPlayback) -> None:

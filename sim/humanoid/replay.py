@@ -585,7 +585,7 @@ def _replay_bioloid(args: argparse.Namespace) -> tuple[str, Recording]:
     world, description = bioloid.build_world(logged)
     with world:
         camera = TinyCamera(*args.size, follow=bioloid.follow, dress=bioloid.decorate, view=bioloid.CAMERA)
-        recording = _outputs(args, fps, logged.seconds, camera)
+        recording = _outputs(args, fps, logged.seconds(description.control_period), camera)
         try:
             result = bioloid.play(logged, world, description, Paced(recording, fps))
         finally:
