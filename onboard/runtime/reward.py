@@ -1,11 +1,15 @@
 """The crawling reward of the Bioloid task (eq. 28, SPEC §4).
 
-r(t) = v_IR(t) − 0.15 per second, where d_IR is the centre IR reading converted to a
-distance (decimetres by default) and low-pass filtered, and v_IR is its filtered approach
-speed −Δd/δt. The filter is SkyAI's: second order, f = 0.5 Hz, q = 0.8, pre-warmed on
-the first reading so an episode does not start with a spurious jump. Each control period
-contributes r·δt, scaled by the robot's reward gain; an action's reward R_n is the sum
-over its periods.
+r(t) = g·v_IR(t) − 0.15 per second, where d_IR is the centre IR reading converted to a
+distance (decimetres by default) and low-pass filtered, v_IR is its filtered approach speed
+−Δd/δt, and g is the robot's reward gain (1 for the King Spider, 5 for the Dinosaur, which
+is slower). The gain scales the approach only, as in SkyAI (benchmarks/bioloid/libbioloid.h:
+the task reward RewardGain·speed, the environment's time penalty −0.15·δt unscaled): a gain on
+the time penalty too would make every second of the Dinosaur cost five times as much, and a
+fall (penalty 4) cheaper than 6 s of standing. The filter is SkyAI's: second order,
+f = 0.5 Hz, q = 0.8, pre-warmed on the first reading so an episode does not start with a
+spurious jump. Each control period contributes r·δt; an action's reward R_n is the sum over
+its periods.
 """
 from __future__ import annotations
 
@@ -66,4 +70,4 @@ class CrawlReward:
         self.speed = 0.0 if self._previous is None else -(filtered - self._previous) / self.dt
         self._previous = filtered
         self.distance = filtered
-        return self.gain * (self.speed - TIME_PENALTY_PER_SECOND) * self.dt
+        return (self.gain * self.speed - TIME_PENALTY_PER_SECOND) * self.dt

@@ -35,10 +35,11 @@ def test_filter_attenuates_above_its_cutoff():
 def test_reward_is_approach_speed_minus_time_penalty():
     dt, gain, speed = 0.1, 2.0, 0.5  # approaching at 0.5 dm/s
     reward = CrawlReward(dt, gain)
-    assert reward(10.0) == pytest.approx(-gain * TIME_PENALTY_PER_SECOND * dt)  # first reading: no speed yet
+    assert reward(10.0) == pytest.approx(-TIME_PENALTY_PER_SECOND * dt)  # first reading: no speed yet
     rewards = [reward(10.0 - speed * dt * k) for k in range(1, 200)]
     assert reward.speed == pytest.approx(speed, rel=1e-6)
-    assert rewards[-1] == pytest.approx(gain * (speed - TIME_PENALTY_PER_SECOND) * dt, rel=1e-6)
+    # the gain scales the approach, not the time penalty (SkyAI's libbioloid.h)
+    assert rewards[-1] == pytest.approx((gain * speed - TIME_PENALTY_PER_SECOND) * dt, rel=1e-6)
     with pytest.raises(ValueError, match="not finite"):
         reward(float("nan"))
 
