@@ -174,3 +174,18 @@ def test_the_gui_mirror_is_posed_like_the_world():
                 assert a == pytest.approx(b, abs=1e-9)
         finally:
             mirror.close()
+
+
+def test_an_episode_after_a_resume_starts_from_the_resumed_robot(tmp_path, capsys):
+    """`--resume` starts a new virtual robot: the replay of a later episode starts there too."""
+    run = [sys.executable, "-m", "onboard.cli", "run", "--auto-start", "--max-episode-seconds", "2", "--seed", "2",
+           "--log-dir", str(tmp_path)]
+    assert subprocess.run(run + ["--episodes", "1"], capture_output=True, timeout=900).returncode == 0
+    log = next(tmp_path.glob("*.msgpack"))
+    assert subprocess.run(run + ["--episodes", "2", "--resume", str(log)], capture_output=True,
+                          timeout=900).returncode == 0
+    logged = bioloid.load_bioloid_episode(log, 1)
+    assert [e.index for e in logged.episodes] == [1]
+    assert any("after a resume" in note for note in logged.notes)
+    assert run_replay([str(log), "--strip", str(tmp_path / "s.png"), "--size", "32x24"]) == 0
+    assert "IR readings as logged" in capsys.readouterr().out
