@@ -99,7 +99,15 @@ class RunFault(RuntimeError):
 
 
 def default_bfset(description: RobotDescription) -> BFSet:
+    """The BF set SkyAI used for the robot (``bf_grid`` of its description): 3 per DoF, either at
+    {−1.7, 0, 1.7} rad with σ 0.5 (the King Spider), or from the lower to the upper limit of each
+    DoF's sensed servo with σ 0.375 of the spacing (the Dinosaur, whose limits are narrow)."""
     n = description.n_dof
+    if description.bf_grid == "joint-limits":
+        low, high = description.sensed_limits()
+        return grid_bfset(low, high, [3] * n, state_indices=range(n), names=description.dof_names, state_dim=n,
+                          sigma=0.375 * (high - low) / 2,
+                          provenance={"method": "grid", "source": "SkyAI Bioloid Dinosaur file (ngnet_z_q5_3.dat)"})
     return grid_bfset([-1.7] * n, [1.7] * n, [3] * n, state_indices=range(n), names=description.dof_names,
                       state_dim=n, sigma=0.5, provenance={"method": "grid", "source": "SkyAI Bioloid 5-DoF file"})
 
@@ -234,7 +242,7 @@ class Runner:
         decision = agent.begin_episode(x)
         commanded = x
         t = action_start = 0.0
-        action_x, action_ir = x, []
+        action_x, action_ir, action_goals = x, [], []
         period = actions = failures = bus_errors = 0
         errors_before = robot.comm_errors  # every failed transaction, the retried ones too
         stale_before = robot.stale_replies
@@ -269,19 +277,22 @@ class Runner:
                 break
             compute_start = time.perf_counter()
             if period >= decision.motion.n_periods:
-                self._log_action(t, action_start, action_x, decision, action_reward, action_ir)
+                self._log_action(t, action_start, action_x, decision, action_reward, action_ir, action_goals)
                 decision = agent.step(action_reward, x)
                 actions += 1
-                action_reward, period, action_start, action_x, action_ir = 0.0, 0, t, x, []
+                action_reward, period, action_start, action_x, action_ir, action_goals = 0.0, 0, t, x, [], []
             commanded = decision.motion.target(period, x)
             compute = time.perf_counter() - compute_start
             write_start = time.perf_counter()
+            sent = None
             try:
                 robot.command(commanded)
+                sent = commanded.tolist()
             except (PortError, ServoError) as exc:
                 end, fault = self._failure(exc), str(exc)
             except CommError:
                 pass  # counted by the robot; the next tick sends the goals again
+            action_goals.append(sent)
             times.add(late, compute, bus_time + time.perf_counter() - write_start)
             if not end:
                 end, fault = self._poll_health()
@@ -294,7 +305,7 @@ class Runner:
         if end == "fell":
             action_reward -= cfg.fall_penalty
             ret -= cfg.fall_penalty
-        self._log_action(t, action_start, action_x, decision, action_reward, action_ir)
+        self._log_action(t, action_start, action_x, decision, action_reward, action_ir, action_goals)
         agent.end_episode(action_reward, x, terminal=end in TERMINAL_ENDS)
         summary = times.summary()
         self.log.write("episode", index=agent.episode - 1, ret=ret, steps=actions + 1, duration=t, end_reason=end,
@@ -396,9 +407,13 @@ class Runner:
         self.clock.reset()
         return "" if typed == "pause" else typed
 
-    def _log_action(self, t: float, start: float, x, decision, reward: float, ir: list[int]) -> None:
+    def _log_action(self, t: float, start: float, x, decision, reward: float, ir: list[int],
+                    goals: list[list[float] | None]) -> None:
+        """``ir``: the IR readings of the action's ticks; ``goals``: the DoF targets each of its ticks
+        sent (None: the write failed). Read in order, an episode's ticks are reading, goals, reading,
+        goals, ..., reading: what ``sim replay`` needs to rebuild it on the virtual robot."""
         self.log.write("action", episode=self.agent.episode, t=start, x=x, action=decision.index, u=decision.u,
-                       R=reward, duration=t - start, ir=ir)
+                       R=reward, duration=t - start, ir=ir, goals=goals)
 
 
 def _interrupt(signum, frame) -> None:

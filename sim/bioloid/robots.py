@@ -67,6 +67,20 @@ neck / tail yaws + = counter-clockwise seen from above. The legs have a built-in
 (``initial_dof = 0``) stands on flat feet (a plate on four corner pads) with bent knees, and the
 knees buckle when the torque is off.
 
+Dinosaur limits and legs (changed after the first learning runs, where DCOB fell in 80 of 80
+episodes): the angle limits are SkyAI's (``benchmarks/bioloid/m/cr/z1.agent``: hip roll ±30°,
+thigh [−80, 30]°, knee [−10, 30]°, foot roll [−45, 0]°, head [−90, 10]°, tail ±90°), except
+the ankles: SkyAI's [10, 45]° assume its mounting, while here 0 is a flat foot (a robot held
+at +10° fell over standing), so they are [0, 35]°, the same span. ID 1 (neck yaw here) keeps
+±60°; SkyAI holds its ID 1 at −90°, another mounting. Thigh and shank are 5 cm (they were
+8 cm, as long as the King Spider's femur + tibia, though the paper calls the Dinosaur's legs
+shorter). Measured: the 243 targets of the Dinosaur's BF grid (3 per DoF over the limits),
+each reached linearly in 0.6 s from the initial pose and held for 1 s, tipped the old robot
+over in 191 cases and this one in 149; with the old ±60° limits and the King Spider's BF grid,
+228 of 243 (in 1.2 s). Still a known gap: DCOB on this robot falls in every episode (3 runs ×
+80 episodes, mostly after one or two actions); random moves topple it, mostly backwards,
+without jumps (see the README).
+
 Masses: an AX-12 is 55 g (32 × 50 × 40 mm); each link carries the servo housings bolted to it
 plus its share of frames (the horn side belongs to the child link). The King Spider weighs
 1.82 kg, the Dinosaur 1.54 kg (:attr:`RobotModel.total_mass`).
@@ -417,14 +431,14 @@ def _king_spider() -> RobotModel:
 
 DINO_TORSO_SIZE = (0.12, 0.09, 0.06)
 DINO_HIP_Y = 0.045
-DINO_THIGH = 0.08
-DINO_SHANK = 0.08
+DINO_THIGH = 0.05
+DINO_SHANK = 0.05
 DINO_CROUCH = math.radians(20.0)
 DINO_FOOT_SIZE = (0.12, 0.075, 0.008)
 DINO_PAD_R = 0.006
-_DINO_LIMITS = {1: (-60, 60), 2: (-60, 60), 3: (-60, 60), 4: (-60, 60), 5: (-60, 60), 6: (-60, 60),
-                7: (-60, 60), 8: (-60, 60), 9: (-60, 60), 10: (-60, 60), 11: (-60, 60), 12: (-60, 60),
-                13: (-60, 60), 14: (-60, 60), 15: (-90, 90)}  # onboard/robot/dinosaur.toml
+_DINO_LIMITS = {1: (-60, 60), 2: (-90, 10), 3: (-30, 30), 4: (-30, 30), 5: (-80, 30), 6: (-30, 80),
+                7: (-10, 30), 8: (-30, 10), 9: (0, 35), 10: (-35, 0), 11: (-45, 0), 12: (0, 45),
+                13: (-90, 90), 14: (-90, 90), 15: (-90, 90)}  # onboard/robot/dinosaur.toml (SkyAI's z1.agent)
 
 
 def _dino_foot_shapes() -> list[_Shape]:
