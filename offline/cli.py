@@ -2,20 +2,19 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import sys
+import warnings
 from pathlib import Path
 
 from onboard.bfset import BFSetError
+from onboard.cliargs import (EXIT_BAD_INPUT, EXIT_INTERRUPTED, Parser, attach_negative_lists, number_list,
+                             positive_number, whole)
 from onboard.formats import FormatError
 
-
-def _floats(text: str) -> list[float]:
-    return [float(v) for v in text.split(",")]
-
-
-def _ints(text: str) -> list[int]:
-    return [int(v) for v in text.split(",")]
+_floats, _counts, _naturals = number_list(float), number_list(int, minimum=1), number_list(int, minimum=0)
+LIST_OPTIONS = ("--low", "--high", "--sigma")  # bounds that may start with a minus sign
 
 
 def _alloc_grid(args: argparse.Namespace) -> int:
@@ -101,34 +100,61 @@ def _info(args: argparse.Namespace) -> int:
     return 0
 
 
-def _curves(args: argparse.Namespace) -> int:
-    import warnings
-
-    from offline.curves import write_report
-    from offline.logs import load_runs
-
+@contextlib.contextmanager
+def _warnings_on_stderr():
+    """Each distinct warning once, as an ``offline: warning:`` line, also when the body fails."""
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         try:
-            runs = load_runs(args.logs, actions=False)
+            yield
+        finally:
+            for message in dict.fromkeys(str(w.message) for w in caught):
+                print(f"offline: warning: {message}", file=sys.stderr)
+
+
+def _load_runs_reporting_warnings(logs: list[Path], *, actions: bool):
+    from offline.logs import load_runs
+
+    with _warnings_on_stderr():
+        return load_runs(logs, actions=actions)
+
+
+def _curves(args: argparse.Namespace) -> int:
+    from offline.curves import write_report
+
+    runs = _load_runs_reporting_warnings(args.logs, actions=False)
+    with _warnings_on_stderr():
+        try:
             paths = write_report(runs, args.out, time_constant=args.time_constant, last=args.last,
                                  reference=args.reference)
         except OSError as exc:
             where = exc.filename if exc.filename is not None else args.out
             raise ValueError(f"{where}: {exc.strerror or exc}; check the path and its permissions") from exc
-        finally:
-            for message in dict.fromkeys(str(w.message) for w in caught):
-                print(f"offline: warning: {message}", file=sys.stderr)
     print(f"{len(runs)} runs from {len(runs.conditions)} condition(s); wrote:")
     for path in paths:
         print(path)
     return 0
 
 
+def _export(args: argparse.Namespace) -> int:
+    from offline.logs import load_runs, write_csv
+
+    runs = _load_runs_reporting_warnings(args.logs, actions=args.actions)
+    try:
+        paths = write_csv(runs, args.csv, actions=args.actions)
+    except OSError as exc:
+        raise ValueError(f"--csv {args.csv}: {exc.strerror or exc}; check the path and its permissions") from exc
+    print(f"{len(runs)} runs, {len(runs.episodes)} episodes; wrote:")
+    for path in paths:
+        print(path)
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
+    parser = Parser(
         prog="offline",
-        description="Offline tools: BF-set allocation (grid, spring-damper), inspection, learning curves.",
+        description="Offline tools: BF-set allocation (grid, spring-damper, EM dynamics-based), inspection, "
+                    "speed benchmark, learning curves and CSV export of run logs.",
         epilog="examples:\n"
                "  offline alloc grid --low=-1.7,-1.7 --high=1.7,1.7 --counts 3,3 --state-dim 2 "
                "--state-indices 0,1 --names q0,q1 -o bf.msgpack\n"
@@ -136,7 +162,9 @@ def build_parser() -> argparse.ArgumentParser:
                "--n 300 --state-dim 21 --state-indices 5,6,7,8,9 -o 5dof-sprdmp.msgpack\n"
                "  offline alloc em --humanoid 5dof-dyn --samples 50000 --units 200 -o 5dof-dyn.msgpack\n"
                "  offline info bf.msgpack --json\n"
-               "  offline curves logs/ --out report/",
+               "  offline curves logs/ --out report/\n"
+               "  offline export logs/ --csv tables/ --actions\n"
+               "Lists of bounds take '--low=-1,-2' or '--low -1,-2'.",
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
@@ -147,9 +175,9 @@ def build_parser() -> argparse.ArgumentParser:
                               description="N points per dimension over a box; σ_d = 0.375 × spacing unless --sigma.")
     grid.add_argument("--low", type=_floats, required=True, help="comma-separated lower bounds, one per dimension")
     grid.add_argument("--high", type=_floats, required=True, help="comma-separated upper bounds")
-    grid.add_argument("--counts", type=_ints, required=True, help="comma-separated points per dimension")
-    grid.add_argument("--state-dim", type=int, required=True, help="length of the full state vector")
-    grid.add_argument("--state-indices", type=_ints, required=True,
+    grid.add_argument("--counts", type=_counts, required=True, help="comma-separated points per dimension")
+    grid.add_argument("--state-dim", type=whole(), required=True, help="length of the full state vector")
+    grid.add_argument("--state-indices", type=_naturals, required=True,
                       help="comma-separated state components the BFs read")
     grid.add_argument("--names", help="comma-separated names of those components (default x<i>)")
     grid.add_argument("--sigma", type=_floats, help="comma-separated std per dimension (default: automatic rule)")
@@ -161,13 +189,13 @@ def build_parser() -> argparse.ArgumentParser:
                     "several seeds, the one with the largest minimum centre distance is kept.")
     for name, kind, text in (("--low", _floats, "comma-separated lower bounds (e.g. joint minima)"),
                              ("--high", _floats, "comma-separated upper bounds"),
-                             ("--state-indices", _ints, "comma-separated state components the BFs read")):
+                             ("--state-indices", _naturals, "comma-separated state components the BFs read")):
         spring.add_argument(name, type=kind, required=True, help=text)
-    spring.add_argument("--n", type=int, required=True, help="number of BFs")
-    spring.add_argument("--state-dim", type=int, required=True, help="length of the full state vector")
+    spring.add_argument("--n", type=whole(), required=True, help="number of BFs")
+    spring.add_argument("--state-dim", type=whole(), required=True, help="length of the full state vector")
     spring.add_argument("--names", help="comma-separated names of those components (default x<i>)")
-    spring.add_argument("--seeds", type=_ints, default=[0, 1, 2], help="comma-separated seeds (default 0,1,2)")
-    spring.add_argument("--max-steps", type=int, default=20000, help="step limit per seed (default 20000)")
+    spring.add_argument("--seeds", type=_naturals, default=[0, 1, 2], help="comma-separated seeds (default 0,1,2)")
+    spring.add_argument("--max-steps", type=whole(), default=20000, help="step limit per seed (default 20000)")
     spring.add_argument("-o", "--out", type=Path, required=True, help="output BF-set file (.msgpack)")
     spring.set_defaults(func=_alloc_spring_damper)
     em = methods.add_parser(
@@ -177,16 +205,16 @@ def build_parser() -> argparse.ArgumentParser:
                     "from random motion of the simulated humanoid or of the toy maze; write the units' centres and "
                     "covariances as a BF set.")
     em.add_argument("--logs", nargs="+", type=Path, help="run logs with per-action states and commands")
-    em.add_argument("--toy-samples", type=int, help="instead of logs: this many samples of toy-maze random motion")
+    em.add_argument("--toy-samples", type=whole(), help="instead of logs: this many samples of toy-maze random motion")
     em.add_argument("--humanoid", metavar="CONDITION",
                     help="instead of logs: random motion of the simulated humanoid in this condition's DoF "
                          "configuration (e.g. 5dof-dyn; needs pybullet): x = the state of eq. 8, u = the DoF "
                          "torques, v = the velocities one 5 ms control period later")
-    em.add_argument("--samples", type=int, default=50000,
+    em.add_argument("--samples", type=whole(), default=50000,
                     help="with --humanoid: samples, one per 5 ms control period (default 50000)")
-    em.add_argument("--units", type=int, default=200, help="units to start from (default 200, the paper's)")
-    em.add_argument("--seed", type=int, default=0, help="seed of the initialisation and divisions (default 0)")
-    em.add_argument("--max-iter", type=int, default=100, help="EM iterations at most (default 100)")
+    em.add_argument("--units", type=whole(), default=200, help="units to start from (default 200, the paper's)")
+    em.add_argument("--seed", type=whole(0), default=0, help="seed of the initialisation and divisions (default 0)")
+    em.add_argument("--max-iter", type=whole(), default=100, help="EM iterations at most (default 100)")
     em.add_argument("--names", help="comma-separated names of the state components (default x<i>)")
     em.add_argument("-o", "--out", type=Path, required=True, help="output BF-set file (.msgpack)")
     em.set_defaults(func=_alloc_em)
@@ -214,23 +242,41 @@ def build_parser() -> argparse.ArgumentParser:
                     "to their last complete record and reported.")
     curves.add_argument("logs", nargs="+", type=Path, metavar="LOG_OR_DIR", help="run logs or directories of them")
     curves.add_argument("--out", type=Path, required=True, metavar="DIR", help="output directory (created)")
-    curves.add_argument("--time-constant", type=float, default=10.0, metavar="EPISODES",
+    curves.add_argument("--time-constant", type=positive_number, default=10.0, metavar="EPISODES",
                         help="low-pass time constant in episodes (default 10)")
-    curves.add_argument("--last", type=int, default=10, metavar="N",
+    curves.add_argument("--last", type=whole(), default=10, metavar="N",
                         help="final performance = mean return of each run's last N episodes (default 10)")
     curves.add_argument("--reference", metavar="METHOD",
                         help="compare every method with this one (default: the best method of each condition)")
     curves.set_defaults(func=_curves)
+    export = sub.add_parser(
+        "export", help="write the tables of run logs as CSV, for analysis elsewhere",
+        description="Load run logs as `offline curves` does (offline.logs.load_runs) and write their tables into "
+                    "--csv: runs.csv (one row per log: path, labels, episodes, whether it was read to its end), "
+                    "episodes.csv (one row per episode: run, method, condition, seed, episode, ret, steps, duration, "
+                    "end_reason, alpha, tau) and, with --actions, actions.csv (one row per action: run, ..., "
+                    "episode, t, action, R, duration, then the state x and the action vector u one column per "
+                    "component, x0 x1 ... u0 u1 ...).",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        epilog="examples:\n  offline export logs/ --csv tables/\n  offline export run.msgpack --csv tables/ --actions")
+    export.add_argument("logs", nargs="+", type=Path, metavar="LOG_OR_DIR", help="run logs or directories of them")
+    export.add_argument("--csv", type=Path, required=True, metavar="DIR", help="output directory (created)")
+    export.add_argument("--actions", action="store_true", help="also write actions.csv (large for long runs)")
+    export.set_defaults(func=_export)
     return parser
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+    argv = sys.argv[1:] if argv is None else argv
+    args = build_parser().parse_args(attach_negative_lists(argv, LIST_OPTIONS))
     try:
         return args.func(args)
     except (BFSetError, FormatError, ValueError) as exc:
         print(f"offline: {exc}", file=sys.stderr)
-        return 2
+        return EXIT_BAD_INPUT
+    except KeyboardInterrupt:
+        print("offline: stopped (Ctrl-C)", file=sys.stderr)
+        return EXIT_INTERRUPTED
 
 
 if __name__ == "__main__":

@@ -31,6 +31,7 @@ import math
 import os
 import shutil
 import tempfile
+import textwrap
 import warnings
 from collections.abc import Iterable
 from pathlib import Path
@@ -39,6 +40,7 @@ import numpy as np
 import pandas as pd
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
+from matplotlib.ticker import MaxNLocator
 
 from offline.logs import LogWarning, Runs, load_runs
 from offline.stats import compare_methods
@@ -201,11 +203,12 @@ def final_per_run(episodes: Runs | pd.DataFrame, last: int = 10, *, value: str =
     """Each run's mean ``value`` over its last ``last`` episodes (the performance of the acquired motion).
 
     Returns one row per run: ``run``, ``condition``, ``method``, ``seed`` (if present),
-    ``final`` and ``episodes`` (how many episodes the run has). "Last" is by episode index.
-    Runs with fewer than ``last`` episodes are left out with a :class:`~offline.logs.LogWarning`
-    (their "final" value would mix in early learning). ``common_episodes=True`` first cuts
-    every run of a group to the episodes all its runs reached, so all windows end at the same
-    episode.
+    ``final``, ``episodes`` (how many episodes the run has) and ``window`` (how many of them
+    the mean is over). "Last" is by episode index. A run with fewer than ``last`` episodes
+    (a quick trial, a run still going) is averaged over all the episodes it has, with a
+    :class:`~offline.logs.LogWarning` that names it: its "final" value mixes in early
+    learning, so the summary says so. ``common_episodes=True`` first cuts every run of a
+    group to the episodes all its runs reached, so all windows end at the same episode.
     """
     last = _check_last(last)
     table = _episodes(episodes, value)
@@ -218,13 +221,12 @@ def final_per_run(episodes: Runs | pd.DataFrame, last: int = 10, *, value: str =
     for key, group in table.sort_values("episode", kind="stable").groupby(keys, sort=False, dropna=False):
         if len(group) < last:
             short.append(f"{key[0]} ({len(group)})")
-            continue
         rows.append({**dict(zip(keys, key)), "final": float(group[value].iloc[-last:].mean()),
-                     "episodes": int(len(group))})
+                     "episodes": int(len(group)), "window": int(min(last, len(group)))})
     if short:
-        warnings.warn(f"{len(short)} run(s) have fewer than {last} episodes and are left out of the final "
-                      f"performance: {', '.join(short)}", LogWarning, stacklevel=2)
-    result = pd.DataFrame(rows, columns=keys + ["final", "episodes"])
+        warnings.warn(f"{len(short)} run(s) have fewer than {last} episodes; their final performance is the mean "
+                      f"of all the episodes they have: {', '.join(short)}", LogWarning, stacklevel=2)
+    result = pd.DataFrame(rows, columns=keys + ["final", "episodes", "window"])
     return _sort_groups(result, conditions, *(["seed"] if "seed" in keys else []), "run") if rows else result
 
 
@@ -280,10 +282,13 @@ def _figure(conditions: list[str], title: str) -> tuple[Figure, list]:
     axes = list(fig.subplots(rows, cols, squeeze=False).ravel())
     for ax in axes[len(conditions):]:
         fig.delaxes(ax)
-    fig.suptitle(title)
+    # Wrapped to the figure's width (about 10 characters an inch at suptitle size): a one-panel
+    # figure is narrower than the long titles, and constrained layout does not shrink text.
+    fig.suptitle(textwrap.fill(title, width=int(10 * fig.get_figwidth())))
     for ax, condition in zip(axes, conditions):
         ax.set_title(str(condition))
         ax.grid(True, alpha=0.3)
+        ax.xaxis.set_major_locator(MaxNLocator(integer=True))  # episodes are whole numbers
     return fig, axes[:len(conditions)]
 
 
@@ -355,10 +360,11 @@ def plot_final_performance(episodes: Runs | pd.DataFrame, last: int = 10, *, val
     """Fig. 14: per method, the mean ± 1 SD over runs of the last-``last``-episode mean, with each run as a dot."""
     per_run = final_per_run(episodes, last, value=value, common_episodes=common_episodes)
     if per_run.empty:
-        raise ValueError(f"nothing to plot: no run has {last} episodes; use a smaller `last`")
+        raise ValueError("nothing to plot: the episode table has no rows")
     conditions = list(dict.fromkeys(per_run["condition"]))
-    fig, axes = _figure(conditions, title or f"Performance of the acquired motion (mean of the last {last} "
-                                             "episodes; mean ± 1 SD over runs)")
+    window = f"the last {last} episodes" + (", or all of a shorter run" if (per_run["window"] < last).any() else "")
+    fig, axes = _figure(conditions, title or f"Performance of the acquired motion (mean of {window}; "
+                                             "mean ± 1 SD over runs)")
     colors = method_colors(per_run["method"])
     for ax, condition in zip(axes, conditions):
         part = per_run[per_run["condition"] == condition]
@@ -385,8 +391,8 @@ def _md_cell(text: object) -> str:
     return str(text).replace("|", "\\|").replace("\n", " ")
 
 
-def _markdown(runs: Runs, summary: pd.DataFrame, *, time_constant: float, last: int, reference: str | None,
-              ci: float, n_boot: int, seed: int, figures: Iterable[str]) -> str:
+def _markdown(runs: Runs, summary: pd.DataFrame, short: list[str], *, time_constant: float, last: int,
+              reference: str | None, ci: float, n_boot: int, seed: int, figures: Iterable[str]) -> str:
     pct = f"{ci * 100:g} %"
     lines = [
         "# Learning-curve summary",
@@ -395,8 +401,8 @@ def _markdown(runs: Runs, summary: pd.DataFrame, *, time_constant: float, last: 
         f"performance: the mean return of each run's last {last} episodes, then mean ± SD (ddof=1) over runs. "
         f"Δ: final mean minus {'the best method' if reference is None else 'the reference ' + repr(reference)}"
         f"'s in the same condition, with a {pct} percentile-bootstrap interval over runs ({n_boot} resamples, "
-        f"seed {seed}; – where either side has fewer than two runs). Runs with fewer than {last} episodes are "
-        f"left out of the table. Curves low-passed with a time constant of {time_constant:g} episodes.",
+        f"seed {seed}; – where either side has fewer than two runs). Curves low-passed with a time constant of "
+        f"{time_constant:g} episodes.",
         "",
         f"| condition | method | runs | episodes | final (mean ± SD) | Δ to {_md_cell(reference or 'best')} "
         f"[{pct} CI] |",
@@ -411,11 +417,15 @@ def _markdown(runs: Runs, summary: pd.DataFrame, *, time_constant: float, last: 
             delta = f"{_fmt(row.diff)} [{_fmt(row.ci_low)}, {_fmt(row.ci_high)}]"
         lines.append(f"| {_md_cell(row.condition)} | {_md_cell(row.method)} | {row.runs} | {episodes} | "
                      f"{_fmt(row.final_mean)} ± {_fmt(row.final_sd)} | {delta} |")
+    if short:
+        lines += ["", f"Runs with fewer than {last} episodes (their final performance is the mean of all the "
+                      "episodes they have, so it mixes in early learning):", ""]
+        lines += [f"- {_md_cell(run)}" for run in short]
     if runs.problems:
         lines += ["", "Logs that were cut off (loaded up to their last complete record):", ""]
         lines += [f"- {_md_cell(p)}" for p in runs.problems]
     if runs.skipped:
-        lines += ["", "Files skipped (not run logs):", ""]
+        lines += ["", "Files skipped:", ""]
         lines += [f"- {_md_cell(path)}: {_md_cell(reason)}" for path, reason in runs.skipped]
     lines += ["", "Figures:", ""] + [f"![{name}]({name})" for name in figures] + [""]
     return "\n".join(lines)
@@ -438,7 +448,8 @@ def write_report(runs: Runs | str | os.PathLike | Iterable[str | os.PathLike], o
     ``summary.md`` last. If anything fails, the files this call already moved into place,
     the staging folder and an (empty) ``out_dir`` this call created are removed, and the error is
     raised; existing files of the same names are replaced only by complete new ones.
-    ``ValueError`` if no run has ``last`` episodes.
+    Runs shorter than ``last`` are averaged over the episodes they have (see
+    :func:`final_per_run`) and listed in ``summary.md``.
     """
     tau = _check_time_constant(time_constant)
     last = _check_last(last)
@@ -446,8 +457,11 @@ def write_report(runs: Runs | str | os.PathLike | Iterable[str | os.PathLike], o
         runs = load_runs(runs)
     summary = summary_table(runs, last, reference=reference, n_boot=n_boot, ci=ci, seed=seed)
     if summary.empty:
-        raise ValueError(f"no run has {last} episodes, so there is no final performance to report; "
-                         "pass a smaller --last")
+        raise ValueError("the runs hold no episode records, so there is nothing to report")
+    with warnings.catch_warnings():  # summary_table has reported the short runs already
+        warnings.simplefilter("ignore", LogWarning)
+        per_run = final_per_run(runs, last)
+    short = [f"{row.run} ({row.episodes} episodes)" for row in per_run.itertuples() if row.window < last]
     out_dir = Path(out_dir)
     created = not out_dir.exists()
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -465,7 +479,7 @@ def write_report(runs: Runs | str | os.PathLike | Iterable[str | os.PathLike], o
             fig.savefig(staging / name, format="png", dpi=dpi)
         summary.to_csv(staging / "summary.csv", index=False)
         (staging / "summary.md").write_text(
-            _markdown(runs, summary, time_constant=tau, last=last, reference=reference, ci=ci, n_boot=n_boot, seed=seed,
+            _markdown(runs, summary, short, time_constant=tau, last=last, reference=reference, ci=ci, n_boot=n_boot, seed=seed,
                       figures=figures), encoding="utf-8")
         for name in (*figures, "summary.csv", "summary.md"):  # summary.md last: it marks a complete report
             target = out_dir / name

@@ -33,6 +33,10 @@ the fix): a path that does not exist, a directory without run logs, a file that 
 log (when named explicitly; inside a directory, files positively identified as another of
 the project's formats, e.g. BF sets or checkpoints, are skipped with a warning and listed in
 ``Runs.skipped``), and a log of a newer format version (the error from ``read_log``).
+
+Skipped with a warning naming the file, and listed in ``Runs.skipped`` (one bad file in a
+folder does not stop the analysis of the others): a 0-byte log, a log cut off inside its
+header, and a log without a single episode record. If nothing is left, ``FormatError``.
 """
 from __future__ import annotations
 
@@ -50,7 +54,7 @@ import pandas as pd
 
 from onboard.formats import LOG_FORMAT, FormatError, read_log
 
-__all__ = ["LogWarning", "LogProblem", "Runs", "load_runs", "find_logs", "expand_column",
+__all__ = ["LogWarning", "LogProblem", "Runs", "load_runs", "find_logs", "damaged_log", "expand_column", "write_csv",
            "EPISODE_COLUMNS", "ACTION_COLUMNS", "RUN_COLUMNS", "UNLABELLED"]
 
 UNLABELLED = "unlabelled"
@@ -100,7 +104,8 @@ class Runs:
         and the problem text (``None`` when complete).
     ``headers``: run id -> the header record as stored (full agent config, BF set, ...).
     ``problems``: a :class:`LogProblem` per log that was cut off or ends in garbage.
-    ``skipped``: ``(path, reason)`` for files inside directories that are not run logs.
+    ``skipped``: ``(path, reason)`` for files that were left out: not run logs (inside
+    directories), empty, cut off in the header, or without episodes.
     """
 
     runs: pd.DataFrame
@@ -159,6 +164,24 @@ def find_logs(paths_or_dirs: str | os.PathLike | Iterable[str | os.PathLike]) ->
         else:
             raise FormatError(f"{item}: no such file or directory; check the path")
     return list(found.values())
+
+
+def damaged_log(path: str | os.PathLike) -> str | None:
+    """Why a file cannot be a run log with anything in it: empty, or cut off inside its header
+    (a run killed while it opened its log). None for any other file, readable or not."""
+    path = Path(path)
+    if path.stat().st_size == 0:
+        return "empty (0 bytes)"
+    with open(path, "rb") as f:
+        unpacker = msgpack.Unpacker(f, raw=False, strict_map_key=False, ext_hook=lambda code, data: None,
+                                    max_buffer_size=1 << 30)
+        try:
+            unpacker.unpack()
+        except msgpack.OutOfData:
+            return "its header is cut off (the run stopped while it opened the log)"
+        except Exception:
+            return None
+    return None
 
 
 def _other_format(path: Path) -> str | None:
@@ -283,10 +306,19 @@ def load_runs(paths_or_dirs: str | os.PathLike | Iterable[str | os.PathLike], *,
     headers: dict[str, dict] = {}
     problems: list[LogProblem] = []
     skipped: list[tuple[Path, str]] = []
+
+    def skip(path: Path, reason: str) -> None:
+        skipped.append((path, reason))
+        warnings.warn(f"{path}: skipped, {reason}", LogWarning, stacklevel=3)
+
     for path, explicit in find_logs(paths_or_dirs):
         try:
             contents = read_log(path)
         except FormatError as exc:
+            damage = damaged_log(path)
+            if damage is not None:
+                skip(path, damage)
+                continue
             kind = _other_format(path)
             if kind is None:
                 raise  # read_log's message names the file and the fix (newer version, empty, not msgpack)
@@ -294,8 +326,11 @@ def load_runs(paths_or_dirs: str | os.PathLike | Iterable[str | os.PathLike], *,
             if explicit:
                 raise FormatError(f"{path}: is {reason}; pass run logs ({LOG_FORMAT!r} files written by a "
                                   "run) or directories that contain them") from exc
-            skipped.append((path, reason))
-            warnings.warn(f"{path}: skipped, {reason}", LogWarning, stacklevel=2)
+            skip(path, reason)
+            continue
+        episodes, acts, resumes = _keep_latest_segment(contents.records)
+        if not episodes:
+            skip(path, "no episodes (the run stopped before its first episode ended)")
             continue
         header = contents.header
         run = path.stem
@@ -308,7 +343,6 @@ def load_runs(paths_or_dirs: str | os.PathLike | Iterable[str | os.PathLike], *,
             run = f"{run}~{serial}"
         headers[run] = header
         labels = {"run": run, "method": _method(header), "condition": _condition(header), "seed": _seed(header)}
-        episodes, acts, resumes = _keep_latest_segment(contents.records)
         for rec in episodes:
             episode_rows.append({**rec, **labels, "episode": rec.get("index", rec.get("episode"))})
         if actions:
@@ -321,9 +355,9 @@ def load_runs(paths_or_dirs: str | os.PathLike | Iterable[str | os.PathLike], *,
                          "actions": len(acts), "complete": contents.complete, "resumes": resumes,
                          "problem": contents.problem, "_fingerprint": _fingerprint(header)})
     if not run_rows:
-        where = ", ".join(str(p) for p, _ in skipped)
-        raise FormatError(f"no run logs among the given paths (skipped {where}); pass run logs or directories "
-                          "that contain them")
+        where = "; ".join(f"{p}: {reason}" for p, reason in skipped)
+        raise FormatError(f"no run logs among the given paths (skipped {where}); pass run logs with episodes "
+                          "or directories that contain them")
 
     runs = pd.DataFrame(run_rows)
     unlabelled = runs[runs["condition"] == UNLABELLED]
@@ -362,3 +396,22 @@ def expand_column(actions: pd.DataFrame, column: str = "x", names: Iterable[str]
     position = list(actions.columns).index(column)
     left, right = actions.iloc[:, :position], actions.iloc[:, position + 1:]
     return pd.concat([left, expanded, right], axis=1)
+
+
+def write_csv(runs: Runs, out_dir: str | os.PathLike, *, actions: bool = False) -> list[Path]:
+    """Write ``runs``'s tables into ``out_dir`` (created) and return the paths written.
+
+    ``runs.csv`` and ``episodes.csv`` as :class:`Runs` holds them; with ``actions=True`` also
+    ``actions.csv``, whose array columns ``x`` and ``u`` are spread by :func:`expand_column`
+    into ``x0 x1 ...`` and ``u0 u1 ...`` (one float column per component).
+    """
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    tables = {"runs.csv": runs.runs, "episodes.csv": runs.episodes}
+    if actions:
+        tables["actions.csv"] = expand_column(expand_column(runs.actions, "x"), "u")
+    paths = []
+    for name, table in tables.items():
+        table.to_csv(out_dir / name, index=False)
+        paths.append(out_dir / name)
+    return paths

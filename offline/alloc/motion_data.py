@@ -105,7 +105,8 @@ def from_run_logs(paths: Sequence[str | os.PathLike] | str | os.PathLike, *, u_k
     ``u_key``/``x_key`` name the record fields used for ũ and x. Pairs with a duration
     that is not finite and positive are dropped (counted in the notes). Truncated or
     corrupt files are read up to the last complete record, with a warning naming the
-    file and the byte offset. Raises ``ValueError`` if no sample could be formed.
+    file and the byte offset; an empty file, or one cut off in its header, is skipped with a
+    warning. Raises ``ValueError`` if no sample could be formed.
     """
     if isinstance(paths, (str, os.PathLike)):
         paths = [paths]
@@ -115,7 +116,17 @@ def from_run_logs(paths: Sequence[str | os.PathLike] | str | os.PathLike, *, u_k
     notes: list[str] = []
     files = []
     for path in paths:
-        contents = formats.read_log(path)
+        try:
+            contents = formats.read_log(path)
+        except formats.FormatError:
+            from offline.logs import damaged_log  # pandas: only when a bad file needs a reason
+
+            damage = damaged_log(path)
+            if damage is None:
+                raise
+            notes.append(f"{path}: skipped, {damage}")
+            warnings.warn(notes[-1], UserWarning, stacklevel=2)
+            continue
         if not contents.complete:
             note = f"{path}: read up to byte {contents.valid_bytes} only: {contents.problem}"
             warnings.warn(note, UserWarning, stacklevel=2)

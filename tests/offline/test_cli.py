@@ -66,3 +66,41 @@ def test_bench_quick_json(capsys):
     sd, em = report["spring_damper"], report["em"]
     assert sd["speedup"] == pytest.approx(sd["reference_ms_per_step"] / sd["fast_ms_per_step"])
     assert em["fast_s_per_iter"] > 0 and em["reference_s_per_iter"] > 0
+
+
+def test_bounds_that_start_negative_may_follow_a_space(tmp_path, capsys):
+    spaced, joined = tmp_path / "spaced.msgpack", tmp_path / "joined.msgpack"
+    common = ["--counts", "3,2", "--state-dim", "2", "--state-indices", "0,1"]
+    assert main(["alloc", "grid", "--low", "-1.57,-0.5", "--high", "1,0.5", *common, "-o", str(spaced)]) == 0
+    assert main(["alloc", "grid", "--low=-1.57,-0.5", "--high=1,0.5", *common, "-o", str(joined)]) == 0
+    assert np.array_equal(BFSet.load(spaced).centers, BFSet.load(joined).centers)
+    assert BFSet.load(spaced).centers[:, 0].min() == -1.57
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["alloc", "grid", "--low=-1,a", "--high=1,1", "--counts", "3,3"], "argument --low: 'a' is not a finite number (in '-1,a')"),
+    (["alloc", "grid", "--low=-1,-1", "--high=1,inf", "--counts", "3,3"], "argument --high: 'inf' is not a finite number"),
+    (["alloc", "grid", "--low=-1,-1", "--high=1,1", "--counts", "3,0"], "argument --counts: '0' is below 1 (in '3,0')"),
+    (["alloc", "spring-damper", "--low=0", "--high=1", "--state-indices", "0", "--state-dim", "1", "--n", "0"],
+     "argument --n: must be at least 1, got 0"),
+    (["alloc", "em", "--toy-samples", "ten"], "argument --toy-samples: 'ten' is not a whole number"),
+    (["curves", "logs", "--out", "x", "--last", "-3"], "argument --last: must be at least 1, got -3"),
+])
+def test_bad_option_values_are_one_line_naming_the_option_and_item(argv, message, tmp_path, capsys):
+    with pytest.raises(SystemExit) as info:
+        main([*argv, *(["--state-dim", "2", "--state-indices", "0,1"] if argv[1:2] == ["grid"] else []),
+              *(["-o", str(tmp_path / "x.msgpack")] if argv[0] == "alloc" else [])])
+    err = capsys.readouterr().err
+    assert info.value.code == 2 and err.count("\n") == 1 and message in err, err
+    assert not (tmp_path / "x.msgpack").exists()
+
+
+@pytest.mark.parametrize("argv", [[], ["alloc"], ["alloc", "em"], ["curves"], ["export"]])
+def test_help_names_the_exit_codes(argv, capsys):
+    with pytest.raises(SystemExit) as info:
+        main([*argv, "--help"])
+    text = " ".join(capsys.readouterr().out.split())
+    assert info.value.code == 0
+    assert "exit codes: 0 done, 2 bad input" in text and "3 device or run fault, 130 stopped by Ctrl-C" in text
+    if not argv:
+        assert "EM" in text and "export" in text

@@ -17,7 +17,7 @@ from offline.cli import main
 from offline.curves import (REPORT_FIGURES, SUMMARY_COLUMNS, final_per_run, final_performance, low_pass,
                             method_order, plot_final_performance, plot_return_curves, plot_smoothed,
                             return_curves, smooth_runs, smoothed_curves, summary_table, write_report)
-from offline.logs import EPISODE_COLUMNS, UNLABELLED, LogWarning, expand_column, load_runs
+from offline.logs import EPISODE_COLUMNS, UNLABELLED, LogWarning, Runs, expand_column, load_runs
 from offline.stats import bootstrap_difference, compare_methods
 from onboard.formats import LogWriter, FormatError, pack, read_log
 
@@ -294,11 +294,16 @@ def test_final_performance_is_mean_and_sd_of_last_ten_means(runs, toy_logs):
     assert five.loc[0, "mean"] == pytest.approx(_matrix(runs.episodes, "dcob")[:, -5:].mean(), abs=1e-12)
 
 
-def test_short_runs_are_left_out_of_the_final_performance(runs):
-    short = runs.episodes[~((runs.episodes["run"] == runs.runs["run"][0]) & (runs.episodes["episode"] >= 5))]
-    with pytest.warns(LogWarning, match="fewer than 10 episodes"):
+def test_short_runs_are_averaged_over_what_they_have(runs):
+    cut = runs.runs["run"][0]
+    short = runs.episodes[~((runs.episodes["run"] == cut) & (runs.episodes["episode"] >= 5))]
+    with pytest.warns(LogWarning, match=f"fewer than 10 episodes.*{cut} \\(5\\)"):
         per_run = final_per_run(short)
-    assert len(per_run) == 5 and runs.runs["run"][0] not in set(per_run["run"])
+    assert len(per_run) == 6
+    row = per_run[per_run["run"] == cut].iloc[0]
+    first_five = runs.episodes[(runs.episodes["run"] == cut) & (runs.episodes["episode"] < 5)]["ret"]
+    assert row["window"] == row["episodes"] == 5 and row["final"] == pytest.approx(first_five.mean(), abs=1e-12)
+    assert (per_run[per_run["run"] != cut]["window"] == 10).all()
     with pytest.raises(ValueError, match="last must be"):
         final_per_run(runs.episodes, last=0)
 
@@ -400,11 +405,13 @@ def test_write_report(runs, tmp_path):
 def test_write_report_lists_problems_and_conditions(toy_logs, tmp_path):
     for i, path in enumerate(toy_logs.paths):
         fixtures.rewrite_header(path, tmp_path / "logs" / path.name, condition="A" if i % 2 else "B")
-    fixtures.truncate_copy(toy_logs.paths[0], tmp_path / "logs" / "cut.msgpack", records=300)
+    fixtures.truncate_copy(tmp_path / "logs" / toy_logs.paths[0].name, tmp_path / "logs" / "cut.msgpack",
+                           records=300)
     with pytest.warns(LogWarning, match="truncated"):
         loaded = load_runs(tmp_path / "logs")
     with pytest.warns(LogWarning, match="fewer than 10 episodes"):  # the cut run has 6
         paths = write_report(loaded, tmp_path / "out", n_boot=500, reference="grid3")
+    assert "Runs with fewer than 10 episodes" in paths[4].read_text() and "- cut (6 episodes)" in paths[4].read_text()
     summary = pd.read_csv(paths[3])
     assert set(zip(summary["condition"], summary["method"])) == {(c, m) for c in "AB" for m in ("dcob", "grid3")}
     markdown = paths[4].read_text()
@@ -430,8 +437,8 @@ def test_write_report_removes_partial_output_on_error(runs, tmp_path, monkeypatc
         write_report(runs, out, n_boot=100)
     assert [p.name for p in out.iterdir()] == ["keep.txt"]
     monkeypatch.undo()
-    with pytest.raises(ValueError, match="no run has 100 episodes"), pytest.warns(LogWarning):
-        write_report(runs, tmp_path / "never", last=100)
+    with pytest.raises(ValueError, match="no episode records"):
+        write_report(Runs(runs.runs.iloc[:0], runs.episodes.iloc[:0], runs.actions.iloc[:0]), tmp_path / "never")
     assert not (tmp_path / "never").exists()
 
 
@@ -457,16 +464,75 @@ def test_cli_curves_bad_input_is_a_one_line_error(toy_logs, tmp_path, capsys):
         ([str(fixtures.write_non_log(tmp_path / "x.msgpack"))], "not a 'dcob-log' header"),
         ([str(fixtures.write_newer_version_log(tmp_path / "v99.msgpack"))], "version 99"),
         ([str(toy_logs.directory), "--time-constant", "0.2"], "time constant"),
-        ([str(toy_logs.directory), "--last", "31"], "no run has 31 episodes"),
     ]
     for args, message in cases:
         assert main(["curves", *args[:1], "--out", str(tmp_path / "out"), *args[1:]]) == 2
         err = capsys.readouterr().err
-        last_line = err.splitlines()[-1]
-        assert last_line.startswith("offline: ") and message in last_line, err
-        if "--last" not in args:
-            assert err.count("\n") == 1, err
+        assert err.startswith("offline: ") and message in err and err.count("\n") == 1, err
+    for option, value, message in (("--last", "0", "must be at least 1, got 0"),
+                                   ("--time-constant", "nan", "must be a finite number > 0, got 'nan'"),
+                                   ("--last", "3.5", "'3.5' is not a whole number")):
+        with pytest.raises(SystemExit) as info:
+            main(["curves", str(toy_logs.directory), "--out", str(tmp_path / "out"), option, value])
+        err = capsys.readouterr().err
+        assert info.value.code == 2 and err.count("\n") == 1, err
+        assert err.startswith(f"offline curves: error: argument {option}: {message}"), err
     assert not (tmp_path / "out").exists()
+
+
+def test_cli_curves_on_runs_shorter_than_last(toy_logs, tmp_path, capsys):
+    logs = tmp_path / "short"
+    logs.mkdir()
+    for path in toy_logs.paths[:3] + toy_logs.paths[3:4]:
+        fixtures.truncate_copy(path, logs / path.name, records=120)  # a few episodes each, cut mid-episode
+    out = tmp_path / "out"
+    assert main(["curves", str(logs), "--out", str(out)]) == 0
+    err = capsys.readouterr().err
+    assert "fewer than 10 episodes; their final performance is the mean of all the episodes they have" in err
+    per_run = final_per_run(load_runs(logs))
+    assert (per_run["window"] == per_run["episodes"]).all() and (per_run["episodes"] < 10).all()
+    summary = pd.read_csv(out / "summary.csv")
+    dcob = per_run[per_run["method"] == "dcob"]["final"]
+    assert summary.loc[summary["method"] == "dcob", "final_mean"].item() == pytest.approx(dcob.mean(), abs=1e-12)
+    for name in REPORT_FIGURES:
+        assert (out / name).read_bytes().startswith(PNG_SIGNATURE)
+    assert "Runs with fewer than 10 episodes" in (out / "summary.md").read_text()
+
+
+def test_cli_curves_skips_empty_header_cut_and_episodeless_logs(toy_logs, tmp_path, capsys):
+    logs = tmp_path / "logs"
+    logs.mkdir()
+    for path in toy_logs.paths:
+        shutil.copy(path, logs / path.name)
+    (logs / "empty.msgpack").write_bytes(b"")
+    header_end = fixtures.record_offsets(toy_logs.paths[0])[0]
+    (logs / "header-cut.msgpack").write_bytes(toy_logs.paths[0].read_bytes()[:header_end // 2])
+    fixtures.truncate_copy(toy_logs.paths[0], logs / "no-episodes.msgpack", records=5)
+    out = tmp_path / "out"
+    assert main(["curves", str(logs), "--out", str(out)]) == 0
+    err = capsys.readouterr().err
+    for name, reason in (("empty.msgpack", "empty (0 bytes)"), ("header-cut.msgpack", "its header is cut off"),
+                         ("no-episodes.msgpack", "no episodes")):
+        assert f"offline: warning: {logs / name}: skipped, {reason}" in err, err
+    assert pd.read_csv(out / "summary.csv")["runs"].sum() == len(toy_logs.paths)
+    assert "empty.msgpack: empty (0 bytes)" in (out / "summary.md").read_text()
+    assert main(["curves", str(logs / "empty.msgpack"), "--out", str(out)]) == 2
+    assert "no run logs among the given paths" in capsys.readouterr().err
+
+
+def test_cli_export_writes_the_tables_of_load_runs(toy_logs, tmp_path, capsys):
+    out = tmp_path / "csv"
+    assert main(["export", str(toy_logs.directory), "--csv", str(out), "--actions"]) == 0
+    loaded = load_runs(toy_logs.directory)
+    episodes = pd.read_csv(out / "episodes.csv")
+    assert list(episodes.columns) == list(EPISODE_COLUMNS) and len(episodes) == len(loaded.episodes)
+    np.testing.assert_array_equal(episodes["ret"], loaded.episodes["ret"])
+    actions = pd.read_csv(out / "actions.csv")
+    assert len(actions) == len(loaded.actions)
+    np.testing.assert_array_equal(actions[["x0", "x1"]].to_numpy(), np.stack(loaded.actions["x"]))
+    u_columns = [c for c in actions.columns if c.startswith("u")]
+    np.testing.assert_array_equal(actions[u_columns].to_numpy(), expand_column(loaded.actions, "u")[u_columns])
+    assert pd.read_csv(out / "runs.csv")["episodes"].tolist() == loaded.runs["episodes"].tolist()
 
 
 def test_cli_curves_help(capsys):
@@ -479,3 +545,22 @@ def test_cli_curves_help(capsys):
     with pytest.raises(SystemExit) as info:
         main(["curves", "logs/"])  # --out is required
     assert info.value.code == 2
+
+
+@pytest.mark.parametrize("plot", [plot_return_curves, plot_smoothed, plot_final_performance],
+                         ids=lambda f: f.__name__)
+def test_figures_hold_their_titles_and_labels(runs, plot):
+    """Everything drawn lies inside the saved image: one panel (the narrowest figure, where a
+    long title used to be clipped on both sides) and four panels on two rows."""
+    four = runs.episodes.assign(condition=runs.episodes["run"].map(
+        {run: f"condition {i % 4}" for i, run in enumerate(runs.runs["run"])}))
+    for table in (runs.episodes, four):
+        fig = plot(table)
+        fig.canvas.draw()
+        renderer = fig.canvas.get_renderer()
+        drawn, image = fig.get_tightbbox(renderer), fig.bbox_inches
+        assert fig.get_layout_engine() is not None and fig._suptitle.get_text()
+        title = fig._suptitle.get_window_extent(renderer)
+        assert 0 <= title.x0 and title.x1 <= fig.bbox.width and title.y1 <= fig.bbox.height, title
+        assert (image.x0 - 1e-6 <= drawn.x0 and drawn.x1 <= image.x1 + 1e-6
+                and image.y0 - 1e-6 <= drawn.y0 and drawn.y1 <= image.y1 + 1e-6), (drawn, image)
