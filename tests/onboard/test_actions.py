@@ -109,7 +109,7 @@ def test_wf_dcob_initial_wires():
     np.testing.assert_array_equal(space.wire_bf, np.repeat(np.arange(K), 3))
     np.testing.assert_array_equal(space.wire_g_low, np.tile([0.05, 0.1, 0.2], K))
     np.testing.assert_array_equal(space.wire_g_high, np.tile([0.1, 0.2, 0.3], K))
-    np.testing.assert_array_equal(space.wire_anchor, space.table[:, 1:])
+    np.testing.assert_array_equal(space.wire_anchor, np.repeat(bfset.centers, 3, axis=0))  # eq. 45: at the BF
 
 
 @pytest.mark.parametrize("n_dof", [1, 2, 3])

@@ -92,7 +92,9 @@ def test_abbreviated_duration_eq44(g, q_trg, d_n_x, f_abbrv, expected_tn):
     m = motion(g, (0.0, 0.0), q_trg, d_n_x=d_n_x, f_abbrv=f_abbrv)
     assert m.t_n == pytest.approx(expected_tn, rel=1e-12)
     assert m.t_n <= m.t_f
-    assert abbreviated_duration(m.t_f, d_n_x, np.abs(np.array(q_trg)).max(), f_abbrv) == m.t_n
+    # the stand-alone function, given T_F and ‖Δ‖∞ by hand (T_F = g·‖Δ‖∞, eq. 2), gives the same hand value
+    max_step = max(abs(v) for v in q_trg)
+    assert abbreviated_duration(g * max_step, d_n_x, max_step, f_abbrv) == pytest.approx(expected_tn, rel=1e-12)
 
 
 @pytest.mark.parametrize("t_n, dt, n", [

@@ -10,7 +10,7 @@ from hypothesis import strategies as st
 from onboard import kernels, reference
 from onboard.actions import METHODS, ActionConfig
 from onboard.agent import Agent, AgentConfig
-from onboard.bfset import grid_bfset
+from onboard.bfset import BFSet, grid_bfset
 from onboard.qlambda import QLambdaConfig
 
 STATE_DIM = 5          # (q0, q1, q2, v, w): the BFs read the three joints only
@@ -18,19 +18,34 @@ Q_INDICES = (0, 1, 2)
 TOL = dict(rtol=1e-9, atol=1e-9)
 
 
-def small_bfset():
-    return grid_bfset([-1.0, -1.0, -1.0], [1.0, 1.0, 1.0], [3, 3, 3], state_indices=(0, 1, 2),
+BF_KINDS = ("diag", "full", "iso")
+
+
+def small_bfset(kind: str = "diag") -> BFSet:
+    """27 units over the three joints: the 3x3x3 grid (diagonal covariances, the grid rule), or
+    27 random centres in the box with random full (correlated, as EM makes them) or iso ones."""
+    grid = grid_bfset([-1.0, -1.0, -1.0], [1.0, 1.0, 1.0], [3, 3, 3], state_indices=(0, 1, 2),
                       names=("q0", "q1", "q2"), state_dim=STATE_DIM)
+    if kind == "diag":
+        return grid
+    rng = np.random.default_rng(11)
+    centers = rng.uniform(-1.0, 1.0, (27, 3))
+    if kind == "iso":
+        cov = rng.uniform(0.1, 0.4, 27)
+    else:
+        mixing = rng.normal(0.0, 0.4, (27, 3, 3))
+        cov = mixing @ np.swapaxes(mixing, 1, 2) + 0.05 * np.eye(3)
+    return BFSet(centers, kind, cov, grid.state_indices, grid.names, STATE_DIM, grid.box_low, grid.box_high)
 
 
 def make_agent(method: str, backend: str, trace_cutoff: float = 0.0, episode_end: str = "terminal",
-               seed: int = 3) -> Agent:
+               seed: int = 3, bf_kind: str = "diag") -> Agent:
     actions = ActionConfig(method, q_indices=Q_INDICES, control_period=0.005)
     qlambda = QLambdaConfig(tau0=0.5, tau_decay=0.05, alpha_decay=0.05, trace_cutoff=trace_cutoff,
                             episode_end=episode_end)
     config = AgentConfig(actions=actions, qlambda=qlambda, state_dim=STATE_DIM, feature_threshold=0.0,
                          seed=seed, backend=backend)
-    return Agent(config, small_bfset())
+    return Agent(config, small_bfset(bf_kind))
 
 
 def script(n_steps: int, seed: int):
@@ -75,11 +90,14 @@ def assert_same_learned_state(fast: Agent, ref: Agent, where: str):
     np.testing.assert_allclose(fast.core.wire_trace, ref.core.wire_trace, **TOL, err_msg=f"wire trace {where}")
 
 
+@pytest.mark.parametrize("bf_kind", BF_KINDS)
 @pytest.mark.parametrize("method", METHODS)
-def test_fast_core_equals_reference(method):
-    """1000 steps of the same events: identical decisions; θ, U and the trace agree to 1e-9 throughout."""
-    fast, ref = make_agent(method, "fast"), make_agent(method, "reference")
+def test_fast_core_equals_reference(method, bf_kind):
+    """1000 steps of the same events: identical decisions; θ, U and the trace agree to 1e-9 throughout,
+    on a diagonal grid and on full-covariance and iso BF sets."""
+    fast, ref = make_agent(method, "fast", bf_kind=bf_kind), make_agent(method, "reference", bf_kind=bf_kind)
     assert fast.core.backend == "fast" and ref.core.backend == "reference"
+    assert fast.bfset.cov_kind == bf_kind
     n_actions = fast.space.n_actions
     assert n_actions == {"dcob": 81, "wf-dcob": 81, "grid3": 27, "grid5": 125, "wf3": 27, "wf5": 125}[method]
     chosen = set()

@@ -472,9 +472,19 @@ def test_config_rejects_nan(field):
         QLambdaConfig(**{field: float("nan")})
 
 
-def test_valid_edge_configs_are_accepted():
-    QLambdaConfig(gamma=0.0, lam=0.0, tau0=0.0, tau_decay=0.0, alpha_decay=0.0, alpha_min=0.0, trace_cutoff=0.0)
-    QLambdaConfig(gamma=1.0, lam=1.0, episode_end="bootstrap", discount="semi-mdp")
+def test_valid_edge_configs_are_accepted_and_behave_at_the_edge():
+    low = QLambdaConfig(gamma=0.0, lam=0.0, tau0=0.0, tau_decay=0.0, alpha_decay=0.0, alpha_min=0.0,
+                        trace_cutoff=0.0)
+    assert [low.tau(n) for n in (0, 10, 10**6)] == [0.0, 0.0, 0.0]            # greedy from the start
+    assert [low.alpha(n) for n in (0, 10, 10**6)] == [low.alpha0] * 3         # no decay: α0 throughout
+    assert low.discount_for(0.7) == 0.0
+    high = QLambdaConfig(gamma=1.0, lam=1.0, episode_end="bootstrap", discount="semi-mdp")
+    assert high.discount_for(0.35) == 1.0 and high.episode_end == "bootstrap"
+    semi = QLambdaConfig(gamma=0.9, discount="semi-mdp", smdp_time_unit=0.1)
+    assert semi.discount_for(0.2) == pytest.approx(0.81, rel=1e-12)          # γ^(T/0.1)
+    for just_outside in ({"gamma": 1.0 + 1e-12}, {"lam": -1e-12}, {"alpha0": 0.0}, {"tau0": -1e-12}):
+        with pytest.raises(QLambdaConfigError, match=next(iter(just_outside))):
+            QLambdaConfig(**just_outside)
 
 
 # ------------------------------------------------------------------------ the agent's fused path

@@ -154,14 +154,20 @@ def test_fig18_greedy_action_is_the_wire_of_the_largest_q():
         assert Q.max() >= q.max() - 2 * EPS * (q.max() - q.min()) / 1.0**2 - 1e-12
         assert us[np.argmax(Q)] == pytest.approx(greedy, abs=1e-12)
         assert wf(q, wires, wires[np.argmax(q)], 0.001)[0] == pytest.approx(Q.max(), abs=1e-15)
+        assert greedy == (-0.5 if x < FIG18_SWITCH else 0.5)
     assert seen == {-0.5, 0.5}  # U1 wins on the left, U2 on the right
     q_left = reference.features(bf, np.array([-1.0])) @ theta
     q_right = reference.features(bf, np.array([1.0])) @ theta
     assert q_left[0] > q_left[1] and q_right[1] > q_right[0]
 
 
-def test_fig18_greedy_switches_once():
-    """q1 − q2 changes sign exactly once on [−1, 1]: U1 left of the crossing, U2 right of it."""
+# q1 = q2 where 0.6 φ_0 = 0.3 φ_0 + 0.6 φ_1, i.e. G_0/G_1 = 2 for Gaussians at 0 and 1 with
+# σ = 0.5 (the normalisation cancels): 2((x−1)² − x²) = ln 2, so x* = (2 − ln 2)/4 ≈ 0.327.
+FIG18_SWITCH = (2 - math.log(2)) / 4
+
+
+def test_fig18_greedy_switches_once_where_the_closed_form_says():
+    """q1 − q2 changes sign exactly once on [−1, 1], at x* = (2 − ln 2)/4: U1 left of it, U2 right."""
     bf, theta, wires = fig18()
     xs = np.linspace(-1, 1, 2001)
     q = np.array([reference.features(bf, np.array([x])) @ theta for x in xs])
@@ -169,6 +175,11 @@ def test_fig18_greedy_switches_once():
     switches = np.flatnonzero(np.diff(greedy))
     assert len(switches) == 1
     assert (greedy[: switches[0] + 1] == -0.5).all() and (greedy[switches[0] + 1:] == 0.5).all()
+    assert xs[switches[0]] < FIG18_SWITCH <= xs[switches[0] + 1]
+    for x, wire in ((FIG18_SWITCH - 1e-9, -0.5), (FIG18_SWITCH + 1e-9, 0.5)):  # either side of x*, by far less
+        q_x = reference.features(bf, np.array([x])) @ theta                  # than the grid's spacing
+        assert wires[np.argmax(q_x), 0] == wire
+        assert abs(q_x[0] - q_x[1]) < 1e-8
 
 
 # ------------------------------------------------------------------------------ clipping

@@ -18,7 +18,14 @@ PAPER_TABLE2 = {  # BFs, DCOB, WF-DCOB, Grid3, WF3, Grid5, WF5
     "6dof-sprdmp": (300, 900, 900, 729, 729, None, None),
     "7dof-sprdmp": (600, 1800, 1800, 2187, 2187, None, None),
 }
-EM_COUNT = {"5dof-dyn"}  # the paper's BF count is what EM gave it (200 → 202); ours is the file's
+EM_COUNT = {"5dof-dyn"}  # the paper's BF count is what EM gave it (200 → 202); ours is what our EM run gave
+
+
+def em_unit_count(cond: conditions.Condition) -> int:
+    """The units the EM run ended with by its own record: started with, plus divisions, less deletions."""
+    p = cond.bfset().provenance
+    assert p["initial_units"] == 200  # footnote 5
+    return p["initial_units"] + p["divisions"] - p["deletions"]
 
 
 def table2_formulas(cond: conditions.Condition, n_bfs: int) -> tuple[int | None, ...]:
@@ -33,11 +40,10 @@ def test_table2_rows_follow_the_formulas_and_equal_the_paper(name):
     cond = conditions.condition(name)
     row = conditions.table2(names=[name])[name]
     got = (row["bfs"], *(row[m] for m in conditions.TABLE2_COLUMNS))
-    assert got == table2_formulas(cond, row["bfs"])
     if name in EM_COUNT:
-        assert row["bfs"] == cond.bfset().n_units and got[3:] == PAPER_TABLE2[name][3:]
+        assert got == table2_formulas(cond, em_unit_count(cond)) and got[3:] == PAPER_TABLE2[name][3:]
     else:
-        assert got == PAPER_TABLE2[name]
+        assert got == table2_formulas(cond, PAPER_TABLE2[name][0]) == PAPER_TABLE2[name]
 
 
 def test_the_dyn_set_is_em_from_200_units_over_the_whole_state():
@@ -98,4 +104,6 @@ def test_cli_table2_json(capsys):
 
     table = json.loads(capsys.readouterr().out)
     assert table["5dof-grid"]["dcob"] == 729 and table["5dof-grid"]["grid5"] is None
-    assert table["5dof-dyn"]["bfs"] == conditions.condition("5dof-dyn").bfset().n_units
+    dyn = conditions.condition("5dof-dyn")
+    expected = dict(zip(("bfs", *conditions.TABLE2_COLUMNS), table2_formulas(dyn, em_unit_count(dyn))))
+    assert table["5dof-dyn"] == expected and expected["dcob"] == 3 * expected["bfs"]
