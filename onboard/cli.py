@@ -112,7 +112,9 @@ def build_parser() -> argparse.ArgumentParser:
                      help="port speed in bps (default: 1000000 direct, 57600 with --link cm5)")
     run.add_argument("--method", choices=METHODS, default="dcob", help="action space (default: dcob)")
     run.add_argument("--bf", help="BF-set file (default: SkyAI's 3^5 grid at {-1.7, 0, 1.7} rad, sigma 0.5)")
-    run.add_argument("--episodes", type=int, default=1, help="episodes in the run, resumed ones included (default: 1)")
+    run.add_argument("--episodes", type=int, default=80,
+                     help="episodes in the run, resumed ones included (default: 80, the paper's King Spider protocol "
+                          "of Figs. 12-14; [q] ends the run earlier, and --resume continues it)")
     run.add_argument("--max-episode-seconds", type=float, default=50.0, help="episode time limit (default: 50)")
     run.add_argument("--seed", type=int, default=0, help="seed of the agent (default: 0)")
     run.add_argument("--log-dir", type=Path, default=DEFAULT_LOG_DIR, help="where the run log goes (default: logs/)")

@@ -61,7 +61,7 @@ class RunConfig:
     baud: int | None = None  # None: the link's own (1 000 000 direct, 57 600 through a CM-5)
     method: str = "dcob"
     bf: str | None = None  # BF-set file; None: SkyAI's 3⁵ grid at {−1.7, 0, 1.7} rad, σ = 0.5
-    episodes: int = 1
+    episodes: int = 80  # the paper's King Spider protocol: 80 episodes a run (Figs. 12-14)
     max_episode_seconds: float = 50.0
     return_floor: float = -40.0  # SkyAI ends an episode when Σr ≤ −40
     fall_penalty: float = 4.0
@@ -124,9 +124,13 @@ class Runner:
         self.overloaded = False  # the last episode ended by a servo overload
         self.stuck_in_row = 0  # episodes in a row that a servo overload ended before their first action was done
         self.live = out.isatty() if hasattr(out, "isatty") else False
+        self.status_shown = False  # the status line is on the terminal, without its newline
 
     def say(self, text: str) -> None:
-        print(text, file=self.out, flush=True)
+        """A whole line; on a terminal it replaces the status line being redrawn there."""
+        clear = "\r\033[K" if self.status_shown else ""
+        self.status_shown = False
+        print(f"{clear}{text}", file=self.out, flush=True)
 
     # ------------------------------------------------------------------ the run
     def run(self) -> int:
@@ -276,7 +280,7 @@ class Runner:
                        fault=fault, alpha=alpha, tau=tau, ir_start=ir_start, bus_errors=bus_errors, timing=summary,
                        temperatures=dict(self.temperatures))
         self.checkpoint()
-        self.say(f"\repisode {agent.episode - 1}: return {ret:7.3f}, {actions + 1} actions, {t:5.1f} s, "
+        self.say(f"episode {agent.episode - 1}: return {ret:7.3f}, {actions + 1} actions, {t:5.1f} s, "
                  f"ended by {end}{': ' + fault if fault else ''}; loop free "
                  f"{summary.get('free_fraction_p50', math.nan):.0%} of each period, {summary.get('overruns', 0)} "
                  f"overruns, {bus_errors} bus errors")
@@ -345,7 +349,8 @@ class Runner:
         recent = sorted(times.lateness[-100:])  # the last 10 s at 10 Hz
         late_p99 = 1e3 * recent[min(len(recent) - 1, int(0.99 * len(recent)))]
         hottest = max(self.temperatures.values(), default=math.nan)
-        print(f"\rep {episode:3d}  t {t:5.1f} s  return {ret:7.3f}  action {action:4d}  IR {distance:5.2f} "
+        self.status_shown = True
+        print(f"\r\033[Kep {episode:3d}  t {t:5.1f} s  return {ret:7.3f}  action {action:4d}  IR {distance:5.2f} "
               f"{self.description.ir_calibration.unit}  late p99 {late_p99:5.1f} ms  bus errors {bus_errors}  "
               f"hottest {hottest:4.0f} °C", end="", file=self.out, flush=True)
 

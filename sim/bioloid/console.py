@@ -81,10 +81,12 @@ def serve(robot_name: str, clock: str, control_period: float, wall_distance: flo
     with VirtualBioloid(robot_name, clock=clock, control_period=control_period, wall_distance=wall_distance,
                         faults=faults, seed=seed, link_dir=link_dir, controller=controller,
                         on_event=lambda event: _emit(f"event {event}")) as robot:
+        if sys.stdin.isatty():  # for a person at a terminal; a program that started us announces us itself
+            print(f"virtual {robot_name} ({clock} clock) on {robot.port}; Ctrl-C or 'quit' stops it", file=sys.stderr,
+                  flush=True)
         _emit(robot.port)
         # The virtual AX-S1 comes calibrated: its curve, in the form of onboard's [ir_calibration].
         _emit("ir-calibration " + json.dumps(IR_CALIBRATION))
-        print(f"virtual {robot_name} ({clock} clock) on {robot.port}; Ctrl-C or 'quit' stops it", file=sys.stderr)
 
         def read_commands() -> None:  # end of input does not stop the robot: only quit, Ctrl-C or SIGTERM
             for line in sys.stdin:

@@ -423,6 +423,8 @@ def test_scripted_run_logs_returns_that_match_the_ir_readings(tmp_path, processe
         assert timing["lateness_max_ms"] >= 0
     stderr = _stderr(tmp_path)
     assert "virtual king-spider" in stderr and "episode 2: return" in stderr
+    # not a terminal: whole lines only, the robot announced once, no PyBullet banner
+    assert "\r" not in stderr and stderr.count("virtual king-spider on") == 1 and "pybullet build" not in stderr
 
 
 def test_the_virtual_operator_presses_wall_and_carries_the_robot_back(tmp_path, processes):
@@ -577,9 +579,13 @@ def test_live_status_line_on_a_terminal(vb, tmp_path):
     lateness p99, bus errors and the hottest servo; the numbers follow the run."""
     with Session(vb, tmp_path / "live.msgpack", _cfg(max_episode_seconds=3.0), out=_Terminal()) as s:
         assert s.join() == run.EXIT_OK
-    pattern = re.compile(r"\rep +0  t +([\d.]+) s  return +(-?[\d.]+)  action +(\d+)  IR +([\d.]+) dm  "
+    text = s.out.getvalue()
+    # the status line is redrawn in place (carriage return, erase to the end of the line); the
+    # episode's line replaces it whole, so no tail of the status line is left glued to it
+    assert "\r\x1b[Kepisode 0: return" in text and text.endswith("\n")
+    pattern = re.compile(r"\r\x1b\[Kep +0  t +([\d.]+) s  return +(-?[\d.]+)  action +(\d+)  IR +([\d.]+) dm  "
                          r"late p99 +([\d.]+) ms  bus errors (\d+)  hottest +(\d+|nan) °C")
-    lines = pattern.findall(s.out.getvalue())
+    lines = pattern.findall(text)
     assert len(lines) >= 5
     times = [float(line[0]) for line in lines]
     assert times == sorted(times) and times[-1] == pytest.approx(3.0, abs=0.51)
