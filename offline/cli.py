@@ -32,14 +32,24 @@ def _alloc_spring_damper(args: argparse.Namespace) -> int:
 
     names = args.names.split(",") if args.names else [f"x{i}" for i in args.state_indices]
     config = SpringDamperConfig(max_steps=args.max_steps)
-    bfset = allocate_to_file(args.n, args.low, args.high, seeds=args.seeds, state_dim=args.state_dim,
-                             state_indices=args.state_indices, names=names, out=args.out, config=config)
+    # the bar counts the step limit of every seed; a seed that converges skips the rest of its own
+    with _bar(args, len(args.seeds) * args.max_steps, "spring-damper", "step") as bar:
+        bfset = allocate_to_file(args.n, args.low, args.high, seeds=args.seeds, state_dim=args.state_dim,
+                                 state_indices=args.state_indices, names=names, out=args.out, config=config,
+                                 on_steps=bar.update)
     p = bfset.provenance
     state = "converged" if p["converged"] else f"NOT converged within {args.max_steps} steps"
     print(f"wrote {args.out}: {bfset.n_units} units, σ = {p['sigma']:.4f} (r = {p['radius']:.4f}), best seed {p['seed']} "
           f"of {p['seeds']}, {state} after {p['steps']} steps; min centre distance {p['min_distance']:.4f}, "
           f"leftover overlap {p['overlap']:.4f}")
     return 0
+
+
+def _bar(args: argparse.Namespace, total: int, desc: str, unit: str):
+    """A tqdm bar (elapsed, rate, ETA) on a terminal or in a notebook; off in a pipe or with --quiet."""
+    from tqdm.auto import tqdm
+
+    return tqdm(total=total, desc=desc, unit=unit, disable=True if args.quiet else None, dynamic_ncols=True)
 
 
 def _humanoid_motion(condition: str, samples: int, seed: int):
@@ -75,9 +85,14 @@ def _alloc_em(args: argparse.Namespace) -> int:
     names = names or [f"x{i}" for i in range(dim)]
     if len(names) != dim:
         raise ValueError(f"--names: {len(names)} names for {dim}-dimensional states")
-    bfset = allocate_em_to_file(data.x, data.u, data.v, n_units=args.units, seed=args.seed, state_dim=dim,
-                                state_indices=range(dim), names=names, out=args.out, max_iter=args.max_iter,
-                                provenance={"data": data.source})
+    with _bar(args, args.max_iter + 1, "EM", "iteration") as bar:
+        def iteration(it: int, units: int, loglik: float) -> None:
+            bar.set_postfix_str(f"{units} units, log-likelihood {loglik:.6g}", refresh=False)
+            bar.update()
+
+        bfset = allocate_em_to_file(data.x, data.u, data.v, n_units=args.units, seed=args.seed, state_dim=dim,
+                                    state_indices=range(dim), names=names, out=args.out, max_iter=args.max_iter,
+                                    provenance={"data": data.source}, on_iteration=iteration)
     p = bfset.provenance
     print(f"wrote {args.out}: {p['initial_units']} units at the start, {bfset.n_units} after EM "
           f"({p['divisions']} divisions, {p['deletions']} deletions; {len(data)} samples, "
@@ -197,6 +212,7 @@ def build_parser() -> argparse.ArgumentParser:
     spring.add_argument("--seeds", type=_naturals, default=[0, 1, 2], help="comma-separated seeds (default 0,1,2)")
     spring.add_argument("--max-steps", type=whole(), default=20000, help="step limit per seed (default 20000)")
     spring.add_argument("-o", "--out", type=Path, required=True, help="output BF-set file (.msgpack)")
+    spring.add_argument("--quiet", action="store_true", help="no progress bar (drawn only on a terminal anyway)")
     spring.set_defaults(func=_alloc_spring_damper)
     em = methods.add_parser(
         "em", help="dynamics-based allocation: EM for the NGnet dynamics model (Sect. 6.3, eq. 7)",
@@ -217,6 +233,8 @@ def build_parser() -> argparse.ArgumentParser:
     em.add_argument("--max-iter", type=whole(), default=100, help="EM iterations at most (default 100)")
     em.add_argument("--names", help="comma-separated names of the state components (default x<i>)")
     em.add_argument("-o", "--out", type=Path, required=True, help="output BF-set file (.msgpack)")
+    em.add_argument("--quiet", action="store_true",
+                    help="no progress bar of the iterations (drawn only on a terminal anyway)")
     em.set_defaults(func=_alloc_em)
     info = sub.add_parser("info", help="describe a BF-set file",
                           description="Print K, dimensions, subspace names, the box, the minimum centre distance, "

@@ -11,7 +11,7 @@ from onboard.runlog import open_run_log
 
 
 def run_toy_demo(method: str, episodes: int, seed: int, log_dir: Path, backend: str, quiet: bool = False) -> int:
-    kernels.warm_up()
+    kernels.warm_up(announce=None if quiet else print)
     agent = Agent(toy.toy_agent_config(method, seed, backend), toy.toy_bfset())
     maze = toy.ToyMaze()
     optimum = maze.optimal_seconds()

@@ -11,6 +11,8 @@ its non-zero entries (see :func:`trace_update`); every other entry is exactly ze
 """
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import numpy as np
 from numba import njit
 
@@ -396,8 +398,15 @@ def new_trace(n_units: int, n_actions: int) -> tuple[np.ndarray, ...]:
             np.full(n_actions, 0, dtype=np.int64))
 
 
-def warm_up() -> None:
-    """Compile (or load from cache) every kernel with the agent's exact argument types."""
+COMPILING_NOTE = "compiling the agent's kernels (first run only, about 15 s)"
+
+
+def warm_up(announce: Callable[[str], None] | None = None) -> None:
+    """Compile (or load from numba's cache) every kernel with the agent's exact argument types.
+
+    Loading from the cache takes about a second; compiling, on a fresh install, about 15 s.
+    ``announce`` (e.g. ``print``) is given :data:`COMPILING_NOTE` when the first kernel was
+    not in the cache (numba's ``stats.cache_misses``), so only a real compile is announced."""
     K, D, A, dim_u = 3, 2, 4, 3
     f8 = np.float64
     x = np.zeros(D)
@@ -408,6 +417,9 @@ def warm_up() -> None:
     scratch = np.zeros(max(K, A, D))
     for inv_std, whitening in ((np.ones((K, D)), np.zeros((0, 0, 0))), (np.zeros((0, 0)), np.ones((K, D, D)))):
         nnz = ngnet_features(x, idx, centers, inv_std, whitening, np.zeros(K), f8(-np.inf), np.zeros(K), scratch, phi_idx, phi_val)
+        if announce is not None and ngnet_features.stats.cache_misses:
+            announce(COMPILING_NOTE)
+            announce = None
     theta = np.zeros((K, A))
     values = np.zeros(A)
     for select in (True, False):

@@ -1,25 +1,55 @@
-"""The simulated experiments: the PyBullet humanoid and the virtual Bioloid."""
+"""The simulated experiments: the PyBullet humanoid and the virtual Bioloid.
+
+PyBullet writes "pybullet build time: ..." to the C-level stderr when its extension module
+is loaded, so every command that simulates would show it. The first ``import pybullet``
+after ``sim`` is imported loads the module with file descriptor 2 pointed at /dev/null.
+The import itself stays where it is needed: ``sim``'s option parsing loads no PyBullet.
+"""
 from __future__ import annotations
 
+import contextlib
+import importlib.abc
+import importlib.machinery
 import os
 import sys
 
 
-def _import_pybullet_quietly() -> None:
-    """PyBullet writes "pybullet build time: ..." to the C-level stderr when it is first
-    imported; every command that imports ``sim`` would show it. Import it once here with
-    file descriptor 2 pointed at /dev/null (later imports print nothing)."""
+@contextlib.contextmanager
+def _stderr_silenced():
     sys.stderr.flush()
     saved, devnull = os.dup(2), os.open(os.devnull, os.O_WRONLY)
     try:
         os.dup2(devnull, 2)
-        import pybullet  # noqa: F401
-    except ImportError:  # an onboard-only install: the modules that need it say so when used
-        pass
+        yield
     finally:
         os.dup2(saved, 2)
         os.close(saved)
         os.close(devnull)
 
 
-_import_pybullet_quietly()
+class _QuietLoader(importlib.abc.Loader):
+    def __init__(self, loader: importlib.abc.Loader) -> None:
+        self.loader = loader
+
+    def create_module(self, spec):
+        with _stderr_silenced():  # an extension module runs its initialisation (the banner) here
+            return self.loader.create_module(spec)
+
+    def exec_module(self, module) -> None:
+        with _stderr_silenced():
+            self.loader.exec_module(module)
+
+
+class _QuietPyBulletFinder(importlib.abc.MetaPathFinder):
+    def find_spec(self, name, path=None, target=None):
+        if name != "pybullet":
+            return None
+        sys.meta_path.remove(self)  # once: later imports find the loaded module
+        spec = importlib.machinery.PathFinder.find_spec(name, path)
+        if spec is not None and spec.loader is not None:
+            spec.loader = _QuietLoader(spec.loader)
+        return spec
+
+
+if "pybullet" not in sys.modules and not any(isinstance(f, _QuietPyBulletFinder) for f in sys.meta_path):
+    sys.meta_path.insert(0, _QuietPyBulletFinder())

@@ -6,6 +6,7 @@ import dataclasses
 import json
 import sys
 
+from onboard.cliargs import EXIT_INTERRUPTED, Parser, positive_number, whole
 from sim import conditions
 
 
@@ -61,25 +62,27 @@ def _sweep(args: argparse.Namespace) -> int:
 
 def _run_options(parser: argparse.ArgumentParser, defaults: dict[str, str]) -> None:
     """The options of a run that ``sim run`` and ``sim sweep`` share (None: RunConfig's default)."""
-    parser.add_argument("--max-episode-seconds", type=float,
+    parser.add_argument("--max-episode-seconds", type=positive_number,
                         help="end each episode after this many simulated seconds (default: the task's 20 s; "
                              "smaller for quick checks)")
-    parser.add_argument("--physics-dt", type=float, help="physics step in s; must divide the 5 ms control period "
+    parser.add_argument("--physics-dt", type=positive_number, help="physics step in s; must divide the 5 ms control period "
                                                          "(default: the world's step, 2.5 ms)")
     parser.add_argument("--action-records", metavar="WHICH",
                         help="episodes whose actions are logged: all, none, every-K, last-N, or a comma list "
                              f"(default: {defaults['action_records']}: the learning's progress and the acquired "
                              "motion; an action record is about 330 bytes, 50 KB an episode of 20 s)")
-    parser.add_argument("--checkpoint-every", type=int, metavar="N",
+    parser.add_argument("--checkpoint-every", type=whole(1), metavar="N",
                         help=f"log the learner every N episodes and after the last (default: "
                              f"{defaults['checkpoint_every']}); a resume re-runs, unlogged, the episodes since the "
                              "last checkpoint, so smaller N resumes faster and makes bigger logs (1.5 MB a "
                              "checkpoint for 5dof-grid DCOB)")
     parser.add_argument("--log-dir", default="logs", help="folder of the logs (default: logs)")
+    parser.add_argument("--quiet", action="store_true",
+                        help="no progress bars (they are drawn only on a terminal anyway)")
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
+    parser = Parser(
         prog="sim",
         description="Simulated experiments of the DCOB paper (PyBullet humanoid; virtual Bioloid).",
         epilog="example:\n  sim table2 --json",
@@ -97,7 +100,7 @@ def build_parser() -> argparse.ArgumentParser:
     table2.set_defaults(func=_table2)
 
     bioloid = sub.add_parser(
-        "bioloid",
+        "bioloid", exit_codes=False,
         help="run a virtual King Spider or Dinosaur behind an emulated Dynamixel bus",
         description="Start a PyBullet Bioloid behind an emulated Dynamixel Protocol 1.0 bus on a pseudo-terminal. "
                     "The device path is the first line of standard output; open it with onboard or "
@@ -151,7 +154,7 @@ def build_parser() -> argparse.ArgumentParser:
                             "projected core-hours of the paper's full protocol")
     bench.add_argument("--condition", default="5dof-grid", help="with --humanoid: the condition (default: 5dof-grid)")
     bench.add_argument("--method", default="dcob", help="with --humanoid: the method (default: dcob)")
-    bench.add_argument("--episodes", type=int, default=20,
+    bench.add_argument("--episodes", type=whole(1), default=20,
                        help="with --humanoid: timed episodes per process and seed, from a fresh learner (default: 20)")
     bench.set_defaults(func=_bench)
 
@@ -166,7 +169,8 @@ def build_parser() -> argparse.ArgumentParser:
                     "checkpoints of the learner. The log is named after the run, in --log-dir. If a complete log of "
                     "the same run is there, nothing is run; a partial one is continued with --resume auto. A run "
                     "stopped at any moment (Ctrl-C, kill) loses only the episode in progress, and its resumed "
-                    "returns are bit-identical to an uninterrupted run's. A progress bar shows on a terminal.",
+                    "returns are bit-identical to an uninterrupted run's. On a terminal a progress bar shows the episodes, elapsed time, rate, ETA and the latest return "
+                    "(--quiet turns it off).",
         formatter_class=argparse.RawDescriptionHelpFormatter,
         epilog="examples:\n  sim run --condition 5dof-grid --task crawl --method dcob --episodes 2000 --seed 0\n"
                "  sim run --condition 5dof-grid --method dcob --episodes 2000 --resume auto\n"
@@ -177,9 +181,9 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--task", help="crawl, crawl-4dof or turn (default: the condition's crawl task)")
     run.add_argument("--method", help=f"dcob, wf-dcob, grid3, grid5, wf3 or wf5, one the condition has in Table 2 "
                                       f"(default: {defaults['method']})")
-    run.add_argument("--episodes", type=int, help=f"episodes to learn in all, a resumed run included (default: "
+    run.add_argument("--episodes", type=whole(1), help=f"episodes to learn in all, a resumed run included (default: "
                                                   f"{defaults['episodes']}; a resumed log: its own)")
-    run.add_argument("--seed", type=int, help=f"seed of the learner (default: {defaults['seed']})")
+    run.add_argument("--seed", type=whole(0), help=f"seed of the learner (default: {defaults['seed']})")
     run.add_argument("--resume", metavar="LOG|auto",
                      help="continue a log from its last checkpoint: LOG, or auto: this run's log in --log-dir if "
                           "there is one (else a new run). The run's options come from the log; options given must "
@@ -197,7 +201,8 @@ def build_parser() -> argparse.ArgumentParser:
                     "fresh interpreter with its own PyBullet client) or, with --scheduler, to a Dask distributed "
                     "cluster whose workers share --log-dir (start them with --nthreads 1). Prints a line per finished "
                     "run and, at the end, per condition and method: runs done and the mean ± SD of the last-10 "
-                    "return.",
+                    "return. On a terminal a bar shows the sweep's runs and, with local processes, one bar each "
+                    "the episodes of the runs in progress (elapsed time, rate, ETA; --quiet turns them off).",
         formatter_class=argparse.RawDescriptionHelpFormatter,
         epilog="examples:\n  sim sweep --conditions 3dof-grid,5dof-grid --methods dcob,wf-dcob,grid3 --runs 5 "
                "--episodes 300\n"
@@ -207,10 +212,10 @@ def build_parser() -> argparse.ArgumentParser:
     sweep.add_argument("--conditions", required=True, help="comma-separated conditions of Table 2")
     sweep.add_argument("--methods", help="comma-separated methods (default: each condition's methods of Table 2)")
     sweep.add_argument("--tasks", help="comma-separated tasks (default: each condition's crawl task)")
-    sweep.add_argument("--runs", type=int, default=15, help="runs per condition, task and method (default: 15)")
-    sweep.add_argument("--episodes", type=int, default=defaults["episodes"],
+    sweep.add_argument("--runs", type=whole(1), default=15, help="runs per condition, task and method (default: 15)")
+    sweep.add_argument("--episodes", type=whole(1), default=defaults["episodes"],
                        help=f"episodes per run (default: {defaults['episodes']})")
-    sweep.add_argument("--workers", type=int, help="local processes (default: one per core)")
+    sweep.add_argument("--workers", type=whole(1), help="local processes (default: one per core)")
     sweep.add_argument("--scheduler", metavar="ADDRESS", help="a Dask scheduler, e.g. tcp://host:8786 (needs dask[distributed])")
     _run_options(sweep, defaults)
     sweep.set_defaults(func=_sweep)
@@ -223,7 +228,11 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    return args.func(args)
+    try:
+        return args.func(args)
+    except KeyboardInterrupt:  # the commands that write something handle it themselves
+        print(f"sim {args.command}: stopped (Ctrl-C)", file=sys.stderr)
+        return EXIT_INTERRUPTED
 
 
 if __name__ == "__main__":

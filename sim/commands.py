@@ -1,47 +1,25 @@
 """The bodies of ``sim run`` and ``sim sweep``: parsed options in, progress and tables out,
-every expected failure as one line that names the fix (exit status 2)."""
+every expected failure as one line that names the fix (exit status 2), a run that fails as
+exit status 3, Ctrl-C or SIGTERM as 130."""
 from __future__ import annotations
 
 import argparse
 import dataclasses
+import itertools
 import signal
 import sys
 import time
 from pathlib import Path
-from typing import TextIO
 
+from onboard import kernels
+from onboard.cliargs import EXIT_BAD_INPUT, EXIT_FAULT, EXIT_INTERRUPTED, EXIT_OK
 from onboard.formats import FormatError
 from sim.experiment import RunConfig, RunError
 from sim.humanoid.runner import RunOutcome, execute, find_run, read_run
+from sim.progress import EpisodeBar, progress_bar
 
 RUN_OPTIONS = ("condition", "task", "method", "seed", "episodes", "max_episode_seconds", "physics_dt",
                "action_records", "checkpoint_every")
-EXIT_OK, EXIT_STOPPED, EXIT_USAGE = 0, 1, 2
-
-
-class ProgressLine:
-    """A bar with the latest return, redrawn with a carriage return on a terminal; silent
-    anywhere else (a file, a pipe, a sweep's workers)."""
-
-    WIDTH = 24
-
-    def __init__(self, label: str, stream: TextIO | None = None) -> None:
-        self.label, self.stream = label, stream or sys.stderr
-        self.live = self.stream.isatty()
-        self.drawn = False
-
-    def __call__(self, done: int, total: int, ret: float) -> None:
-        if not self.live:
-            return
-        filled = self.WIDTH * done // total
-        print(f"\r{self.label} [{'#' * filled}{'.' * (self.WIDTH - filled)}] {done}/{total}  return {ret:9.3f}",
-              end="", file=self.stream, flush=True)
-        self.drawn = True
-
-    def close(self) -> None:
-        if self.drawn:
-            print(file=self.stream, flush=True)
-            self.drawn = False
 
 
 def _interrupt(signum, frame) -> None:
@@ -61,7 +39,8 @@ def run_command(args: argparse.Namespace) -> int:
     except (ValueError, FormatError) as exc:  # RunConfig's checks, an unreadable log
         return _usage("sim run", exc)
     signal.signal(signal.SIGTERM, _interrupt)  # a kill takes the Ctrl-C way out: the log is closed
-    progress = ProgressLine(f"{config.condition} {config.task} {config.method} seed {config.seed}")
+    kernels.warm_up(announce=None if args.quiet else lambda note: print(f"sim run: {note}", file=sys.stderr))
+    progress = EpisodeBar(f"{config.condition} {config.task} {config.method} seed {config.seed}", quiet=args.quiet)
     try:
         outcome = execute(config, log_dir, args.resume, progress)
     except (RunError, FormatError) as exc:
@@ -73,7 +52,7 @@ def run_command(args: argparse.Namespace) -> int:
         done = len(logged.returns) if logged else 0
         print(f"sim run: stopped after {done} episodes, only the one in progress is lost; continue with the same "
               "command and --resume auto", file=sys.stderr)
-        return EXIT_STOPPED
+        return EXIT_INTERRUPTED
     progress.close()
     print(_outcome_line(outcome))
     return EXIT_OK
@@ -85,9 +64,9 @@ def _outcome_line(outcome: RunOutcome) -> str:
             f"{outcome.last10:.3f}")
 
 
-def _usage(command: str, exc: Exception) -> int:
+def _usage(command: str, exc: Exception | str) -> int:
     print(f"{command}: {exc}", file=sys.stderr)
-    return EXIT_USAGE
+    return EXIT_BAD_INPUT
 
 
 def sweep_command(args: argparse.Namespace) -> int:
@@ -104,25 +83,72 @@ def sweep_command(args: argparse.Namespace) -> int:
     print(f"sim sweep: {len(configs)} runs on {where}; logs in {args.log_dir}", flush=True)
     start = time.monotonic()
 
+    overall = progress_bar(len(configs), "sweep", quiet=args.quiet, unit="run", position=0)
+
     def done(config: RunConfig, outcome: RunOutcome | BaseException) -> None:
         text = _outcome_line(outcome) if isinstance(outcome, RunOutcome) else f"{config.name}: failed: {outcome}"
-        print(f"[{time.monotonic() - start:7.0f} s] {text}", flush=True)
+        overall.write(f"[{time.monotonic() - start:7.0f} s] {text}", file=sys.stdout)
+        overall.update()
 
     try:
-        with sweep_executor(args.workers, args.scheduler) as executor:
-            outcomes, failures = run_sweep(configs, Path(args.log_dir), executor, done)
+        with sweep_executor(args.workers, args.scheduler) as executor, \
+                RunBars(quiet=args.quiet or args.scheduler is not None) as bars:
+            outcomes, failures = run_sweep(configs, Path(args.log_dir), executor, done, bars.queue)
     except KeyboardInterrupt:
+        overall.close()
         print("sim sweep: stopped; run the same command again to finish it (complete runs are skipped, partial ones "
               "continued)", file=sys.stderr)
-        return EXIT_STOPPED
+        return EXIT_INTERRUPTED
     except OSError as exc:  # a scheduler that cannot be reached
         return _usage("sim sweep", f"{exc}; check --scheduler (e.g. tcp://host:8786) or leave it out to run locally")
+    overall.close()
     print(_summary_table(summary(outcomes)))
     if failures:
         print(f"sim sweep: {len(failures)} runs failed (see above); fix the cause and run the same command again",
               file=sys.stderr)
-        return EXIT_STOPPED
+        return EXIT_FAULT
     return EXIT_OK
+
+
+class RunBars:
+    """A bar per run in progress, below the sweep's: the local workers put ``(name, done, total,
+    return)`` on :attr:`queue` after each episode, and a thread here draws them. ``queue`` is
+    None when quiet (and on a Dask cluster, whose workers cannot reach this process's queue)."""
+
+    def __init__(self, quiet: bool) -> None:
+        self.quiet, self.queue, self._manager, self._thread = quiet, None, None, None
+
+    def __enter__(self) -> "RunBars":
+        if not self.quiet and sys.stderr.isatty():
+            import multiprocessing
+            import threading
+
+            self._manager = multiprocessing.get_context("spawn").Manager()
+            self.queue = self._manager.Queue()
+            self._thread = threading.Thread(target=self._draw, daemon=True)
+            self._thread.start()
+        return self
+
+    def _draw(self) -> None:
+        bars: dict[str, EpisodeBar] = {}
+        while (item := self.queue.get()) is not None:
+            name, done, total, ret = item
+            if name not in bars:  # the lowest free line under the sweep's bar
+                taken = {b.position for b in bars.values()}
+                bars[name] = EpisodeBar(name, position=next(i for i in itertools.count(1) if i not in taken),
+                                        leave=False)
+            bar = bars[name]
+            bar(done, total, ret)
+            if done >= total:
+                bars.pop(name).close()
+        for bar in bars.values():
+            bar.close()
+
+    def __exit__(self, *exc_info) -> None:
+        if self.queue is not None:
+            self.queue.put(None)
+            self._thread.join(timeout=5)
+            self._manager.shutdown()
 
 
 def _names(text: str) -> list[str]:

@@ -66,7 +66,7 @@ import math
 import time
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
-from typing import Any, Mapping, Sequence
+from typing import Any, Callable, Mapping, Sequence
 
 import numpy as np
 
@@ -559,7 +559,7 @@ class EMResult:
 
 def fit_em(x: np.ndarray, u: np.ndarray | None, v: np.ndarray, *, n_units: int, seed: int = 0,
            config: EMConfig = EMConfig(), init: Mapping[str, Any] | None = None,
-           backend: Any = "fast") -> EMResult:
+           backend: Any = "fast", on_iteration: Callable[[int, int, float], None] | None = None) -> EMResult:
     """Fit eq. 7 by batch EM with unit deletion and division (see the module doc).
 
     x (N, D): the states in the subspace the BFs read; u (N, n_u) the commands ũ or None;
@@ -567,6 +567,7 @@ def fit_em(x: np.ndarray, u: np.ndarray | None, v: np.ndarray, *, n_units: int, 
     "mu" (K, D), "cov" (K, D, D) and optionally "pi", "W" (K, Dy, P + 1), "sigma2"; then
     ``n_units`` is ignored. ``backend`` is "fast" (numba) or an object with the
     ``e_step``/``m_step`` methods of :class:`FastBackend` (e.g. the numpy reference).
+    ``on_iteration(iteration, units, loglik)`` is called after each E-step (a progress bar).
     """
     start = time.perf_counter()
     if backend == "fast":
@@ -595,6 +596,8 @@ def fit_em(x: np.ndarray, u: np.ndarray | None, v: np.ndarray, *, n_units: int, 
         resp, ll, counts = backend.e_step(data, units, config)
         loglik.append(ll - jac)
         objective.append(ll - jac - _penalty(units, config.ridge))
+        if on_iteration is not None:
+            on_iteration(it, units.n, loglik[-1])
         if it > 0 and not pending and (not events or events[-1]["iteration"] < it - 1) \
                 and abs(loglik[-1] - loglik[-2]) < config.tol * n:
             converged = True
@@ -626,14 +629,15 @@ def fit_em(x: np.ndarray, u: np.ndarray | None, v: np.ndarray, *, n_units: int, 
 
 def allocate_em_to_file(x: np.ndarray, u: np.ndarray | None, v: np.ndarray, *, n_units: int, seed: int,
                         state_dim: int, state_indices: Sequence[int], names: Sequence[str], out: str | Path,
-                        provenance: Mapping[str, Any] | None = None, **config: Any) -> BFSet:
+                        provenance: Mapping[str, Any] | None = None,
+                        on_iteration: Callable[[int, int, float], None] | None = None, **config: Any) -> BFSet:
     """Fit eq. 7 (:func:`fit_em`, ``EMConfig(**config)``) and write the BF set {μ_k, Σ_k}.
 
     x is (N, len(state_indices)): the subspace the BFs read; u the commands (N, n_u) or
     None; v the targets (N, n_v); ``provenance`` is added to the file's (e.g. how the data
     were made). Returns the BF set written to ``out``.
     """
-    result = fit_em(x, u, v, n_units=n_units, seed=seed, config=EMConfig(**config))
+    result = fit_em(x, u, v, n_units=n_units, seed=seed, config=EMConfig(**config), on_iteration=on_iteration)
     bfset = result.to_bfset(state_indices=state_indices, names=names, state_dim=state_dim, provenance=provenance)
     bfset.save(out)
     return bfset

@@ -13,7 +13,7 @@ from __future__ import annotations
 import warnings
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Sequence
+from typing import Callable, Sequence
 
 import numpy as np
 
@@ -49,8 +49,15 @@ class SpringDamperResult:
     seed: int
 
 
+PROGRESS_EVERY = 100  # steps between calls of ``on_steps``
+
+
 def allocate(n_units: int, low: Sequence[float], high: Sequence[float], seed: int = 0,
-             config: SpringDamperConfig = SpringDamperConfig()) -> SpringDamperResult:
+             config: SpringDamperConfig = SpringDamperConfig(),
+             on_steps: Callable[[int], None] | None = None) -> SpringDamperResult:
+    """Spread ``n_units`` spheres in the box by the pseudo-dynamics; ``on_steps(n)`` is told of
+    every :data:`PROGRESS_EVERY` steps done and, at the end, of the steps of ``max_steps`` left
+    unused, so a bar over ``max_steps`` per seed ends full."""
     low, high = np.asarray(low, dtype=np.float64), np.asarray(high, dtype=np.float64)
     if n_units < 2:
         raise ValueError(f"n_units: spring-damper allocation needs at least 2 units, got {n_units}")
@@ -80,14 +87,19 @@ def allocate(n_units: int, low: Sequence[float], high: Sequence[float], seed: in
         if steps >= config.window and history.mean() < config.tolerance * first:
             converged = True
             break
+        if on_steps is not None and steps % PROGRESS_EVERY == 0:
+            on_steps(PROGRESS_EVERY)
+    if on_steps is not None:
+        on_steps(config.max_steps - steps // PROGRESS_EVERY * PROGRESS_EVERY)
     d_min = float(kernels.min_pair_distance(x))
     return SpringDamperResult(x, radius, steps, converged, d_min, max(0.0, 2 * radius - d_min), seed)
 
 
 def allocate_best(n_units: int, low: Sequence[float], high: Sequence[float], seeds: Sequence[int],
-                  config: SpringDamperConfig = SpringDamperConfig()) -> tuple[SpringDamperResult, list[SpringDamperResult]]:
+                  config: SpringDamperConfig = SpringDamperConfig(), on_steps: Callable[[int], None] | None = None,
+                  ) -> tuple[SpringDamperResult, list[SpringDamperResult]]:
     """Run every seed; the best has the largest minimum centre distance."""
-    results = [allocate(n_units, low, high, seed, config) for seed in seeds]
+    results = [allocate(n_units, low, high, seed, config, on_steps) for seed in seeds]
     return max(results, key=lambda r: r.min_distance), results
 
 
@@ -109,8 +121,9 @@ class OverpackedBox(UserWarning):
 
 
 def allocate_to_file(n_units: int, low, high, *, seeds: Sequence[int], state_dim: int, state_indices: Sequence[int],
-                     names: Sequence[str], out: Path, config: SpringDamperConfig = SpringDamperConfig()) -> BFSet:
-    best, results = allocate_best(n_units, low, high, seeds, config)
+                     names: Sequence[str], out: Path, config: SpringDamperConfig = SpringDamperConfig(),
+                     on_steps: Callable[[int], None] | None = None) -> BFSet:
+    best, results = allocate_best(n_units, low, high, seeds, config, on_steps)
     if best.overlap > 0.5 * best.radius:
         # At rest the overlap is about f_int/k whatever N is; once that is comparable to the
         # radius the spheres sit inside each other and the set is not a spread allocation.

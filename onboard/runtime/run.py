@@ -139,7 +139,7 @@ class Runner:
             self.max_torques = self.robot.read_max_torques()
             if self.clock.pace:  # lockstep: each sync write is a physics period, there is no cycle to time
                 self._check_cycle()
-            kernels.warm_up()  # compile before the robot is armed
+            kernels.warm_up(announce=self.say)  # compile before the robot is armed
             self.robot.torque(True)
             if self.keys.enabled:
                 self.say(legend())

@@ -42,6 +42,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
+from onboard.cliargs import EXIT_BAD_INPUT, EXIT_FAULT, whole
 from onboard.formats import FormatError, read_log
 from sim.conditions import CONDITIONS, CONTROL_PERIOD
 from sim.humanoid.tasks import TASKS
@@ -409,7 +410,7 @@ def add_replay_arguments(parser: argparse.ArgumentParser) -> None:
         "  sim replay LOG --out motion.mp4")
     parser.formatter_class = argparse.RawDescriptionHelpFormatter
     parser.add_argument("log", help="a run log written by `sim run`")
-    parser.add_argument("--episode", type=int, metavar="N",
+    parser.add_argument("--episode", type=whole(0), metavar="N",
                         help="which episode (default: the last one whose actions the log holds)")
     parser.add_argument("--out", required=True, metavar="PATH",
                         help="motion.gif, motion.mp4 or a folder such as frames/")
@@ -417,6 +418,8 @@ def add_replay_arguments(parser: argparse.ArgumentParser) -> None:
                         help=f"frames per simulated second (default: {DEFAULT_FPS:g})")
     parser.add_argument("--size", type=_size, default=(320, 240), metavar="WxH",
                         help="image size in pixels (default: 320x240)")
+    parser.add_argument("--quiet", action="store_true",
+                        help="no progress bar (it is drawn only on a terminal anyway)")
     parser.set_defaults(func=cmd_replay)
 
 
@@ -435,6 +438,8 @@ def _report_playback(command: str, logged: LoggedEpisode, result: Playback) -> N
 
 
 def cmd_replay(args: argparse.Namespace) -> int:
+    from sim.progress import progress_bar
+
     try:
         logged = load_episode(args.log, args.episode)
         for note in logged.notes:
@@ -442,16 +447,19 @@ def cmd_replay(args: argparse.Namespace) -> int:
         env, space = rebuild(logged.header)
         with env:
             sink = open_output(args.out, args.fps, args.size)
+            bar = progress_bar(len(logged.actions), f"episode {logged.episode}", quiet=args.quiet, unit="action",
+                               iterable=logged.actions)
             try:
-                result = play(env, space, logged.actions, _Recording(TinyCamera(*args.size), sink), args.fps)
+                result = play(env, space, bar, _Recording(TinyCamera(*args.size), sink), args.fps)
             finally:
+                bar.close()
                 sink.close()
     except (ReplayError, FormatError) as exc:
         print(f"sim replay: {exc}", file=sys.stderr)
-        return 1
+        return EXIT_BAD_INPUT
     except OSError as exc:
         print(f"sim replay: cannot write --out {args.out}: {exc.strerror or exc}", file=sys.stderr)
-        return 1
+        return EXIT_BAD_INPUT
     _report_playback("sim replay", logged, result)
     width, height = args.size
     print(f"{args.out}: {result.frames} frames of episode {logged.episode} ({result.actions} actions, "
@@ -545,17 +553,17 @@ def add_view_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--task", choices=list(TASKS),
                         help="whose start pose to show (default: the condition's crawl task; with --log: the log's)")
     parser.add_argument("--log", help="a run log written by `sim run`: replay one of its episodes")
-    parser.add_argument("--episode", type=int, metavar="N", help="with --log: which episode (default: the last)")
+    parser.add_argument("--episode", type=whole(0), metavar="N", help="with --log: which episode (default: the last)")
     parser.set_defaults(func=cmd_view)
 
 
 def cmd_view(args: argparse.Namespace) -> int:
     if args.episode is not None and args.log is None:
         print("sim view: --episode needs --log", file=sys.stderr)
-        return 2
+        return EXIT_BAD_INPUT
     if args.log is not None and (args.condition or args.task):
         print("sim view: with --log the condition and the task are the log's; drop --condition/--task", file=sys.stderr)
-        return 2
+        return EXIT_BAD_INPUT
     try:
         if args.log is not None:
             logged = load_episode(args.log, args.episode)
@@ -567,22 +575,22 @@ def cmd_view(args: argparse.Namespace) -> int:
             env = HumanoidEnv(args.condition or "5dof-grid", args.task)
     except (ReplayError, FormatError) as exc:
         print(f"sim view: {exc}", file=sys.stderr)
-        return 1
+        return EXIT_BAD_INPUT
     with env:
         problem = display_problem()
-        if problem:
+        if problem:  # the machine, not the input: a device fault
             print(f"sim view: no display ({problem}); render the motion headless instead: "
                   "sim replay LOG --out motion.gif", file=sys.stderr)
-            return 1
+            return EXIT_FAULT
         try:
             gui = _GuiMirror()
             result = play(env, space, logged.actions if logged else [], gui, VIEW_FPS)
             if logged:
                 _report_playback("sim view", logged, result)
             gui.wait_closed()
-        except ReplayError as exc:
+        except ReplayError as exc:  # the GUI did not open
             print(f"sim view: {exc}", file=sys.stderr)
-            return 1
+            return EXIT_FAULT
         except KeyboardInterrupt:
             pass
     return 0

@@ -38,9 +38,14 @@ def sweep_configs(conditions: Sequence[str], methods: Sequence[str] | None, runs
             for seed in range(runs)]
 
 
-def run_task(config: RunConfig, log_dir: str) -> RunOutcome:
-    """One run of a sweep; module-level so that executors pickle it by name."""
-    return execute(config, Path(log_dir), resume="auto")
+def run_task(config: RunConfig, log_dir: str, progress_queue=None) -> RunOutcome:
+    """One run of a sweep; module-level so that executors pickle it by name. With a
+    ``progress_queue`` (a multiprocessing Manager's queue), ``(name, done, total, return)`` is put
+    on it after each episode."""
+    def report(done: int, total: int, ret: float) -> None:
+        progress_queue.put((config.name, done, total, ret))
+
+    return execute(config, Path(log_dir), resume="auto", progress=report if progress_queue is not None else None)
 
 
 @contextlib.contextmanager
@@ -61,9 +66,10 @@ def sweep_executor(workers: int | None = None, scheduler: str | None = None) -> 
 
 def run_sweep(configs: Sequence[RunConfig], log_dir: Path, executor: Executor,
               on_done: Callable[[RunConfig, RunOutcome | BaseException], None] | None = None,
-              ) -> tuple[list[RunOutcome], list[tuple[RunConfig, BaseException]]]:
-    """Run every config; a failed run is reported and the others go on."""
-    futures = {executor.submit(run_task, config, str(log_dir)): config for config in configs}
+              progress_queue=None) -> tuple[list[RunOutcome], list[tuple[RunConfig, BaseException]]]:
+    """Run every config; a failed run is reported and the others go on. ``progress_queue``:
+    see :func:`run_task`."""
+    futures = {executor.submit(run_task, config, str(log_dir), progress_queue): config for config in configs}
     outcomes, failures = [], []
     for future in as_completed(futures):
         config = futures[future]

@@ -1,7 +1,10 @@
 """offline alloc grid writes a BF file that onboard reads; offline info describes it."""
 from __future__ import annotations
 
+import io
 import json
+import re
+import sys
 
 import numpy as np
 import pytest
@@ -104,3 +107,27 @@ def test_help_names_the_exit_codes(argv, capsys):
     assert "exit codes: 0 done, 2 bad input" in text and "3 device or run fault, 130 stopped by Ctrl-C" in text
     if not argv:
         assert "EM" in text and "export" in text
+
+
+class _Terminal(io.StringIO):
+    def isatty(self) -> bool:
+        return True
+
+
+@pytest.mark.parametrize("quiet", [False, True])
+def test_em_shows_its_iterations_on_a_terminal_only(tmp_path, monkeypatch, capsys, quiet):
+    terminal = _Terminal()
+    monkeypatch.setattr(sys, "stderr", terminal)
+    argv = ["alloc", "em", "--toy-samples", "800", "--units", "6", "--max-iter", "12", "-o", str(tmp_path / "em.msgpack")]
+    assert main(argv + (["--quiet"] if quiet else [])) == 0
+    text = terminal.getvalue()
+    if quiet:
+        assert text == ""
+        return
+    counts = [int(n) for n in re.findall(r"\rEM: +\d+%\|[^|]*\| (\d+)/13 ", text)]
+    assert counts and counts == sorted(counts) and "units, log-likelihood" in text
+    iterations = BFSet.load(tmp_path / "em.msgpack").provenance["iterations"]
+    assert counts[-1] in (iterations, iterations + 1)  # one E-step a pass; converged runs stop early
+    monkeypatch.setattr(sys, "stderr", io.StringIO())  # not a terminal: no bar
+    assert main(argv[:-1] + [str(tmp_path / "again.msgpack")]) == 0
+    assert sys.stderr.getvalue() == ""

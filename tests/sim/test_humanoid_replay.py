@@ -160,7 +160,7 @@ def test_a_log_of_sim_run_replays_to_its_end(tmp_path, capsys):
 
 
 def test_missing_episode(log_path, tmp_path, capsys):
-    assert run_replay([str(log_path), "--episode", "7", "--out", str(tmp_path / "m.gif")]) == 1
+    assert run_replay([str(log_path), "--episode", "7", "--out", str(tmp_path / "m.gif")]) == 2
     err = capsys.readouterr().err.strip()
     assert err == (f"sim replay: {log_path}: no actions of episode 7 (a run logs those of the episodes its "
                    "--action-records picks); it has those of 2 episode(s): 0, 1")
@@ -183,14 +183,14 @@ def test_a_log_that_is_not_from_sim_run(tmp_path, capsys):
     robot_log = tmp_path / "robot.msgpack"
     with LogWriter(robot_log, {"agent_config": {}, "seed": 0}) as log:
         log.write("action", episode=0, t=0.0, x=np.zeros(3), R=0.0, duration=0.1)
-    assert run_replay([str(robot_log), "--out", str(tmp_path / "a.gif")]) == 1
+    assert run_replay([str(robot_log), "--out", str(tmp_path / "a.gif")]) == 2
     err = capsys.readouterr().err
     assert "not a `sim run` log (its header has no condition, task, env_config, bfset)" in err
     garbage = tmp_path / "garbage.msgpack"
     garbage.write_bytes(pack({"hello": 1}))
-    assert run_replay([str(garbage), "--out", str(tmp_path / "a.gif")]) == 1
+    assert run_replay([str(garbage), "--out", str(tmp_path / "a.gif")]) == 2
     assert "is not a 'dcob-log' header" in capsys.readouterr().err
-    assert run_replay([str(tmp_path / "absent.msgpack"), "--out", str(tmp_path / "a.gif")]) == 1
+    assert run_replay([str(tmp_path / "absent.msgpack"), "--out", str(tmp_path / "a.gif")]) == 2
     assert "file not found" in capsys.readouterr().err
 
 
@@ -198,13 +198,13 @@ def test_a_log_that_is_not_from_sim_run(tmp_path, capsys):
 def test_an_unwritable_out_fails_before_the_replay(log_path, tmp_path, capsys, monkeypatch, out):
     (tmp_path / "a_file").write_text("not a folder")
     monkeypatch.setenv("PATH", str(fake_ffmpeg(tmp_path)))
-    assert run_replay([str(log_path), "--out", str(tmp_path / out)]) == 1
+    assert run_replay([str(log_path), "--out", str(tmp_path / out)]) == 2
     err = capsys.readouterr().err.strip()
     assert err == f"sim replay: cannot write --out {tmp_path / out}: {tmp_path / 'a_file'} is not a folder"
 
 
 def test_out_of_another_kind(log_path, tmp_path, capsys):
-    assert run_replay([str(log_path), "--out", str(tmp_path / "motion.avi")]) == 1
+    assert run_replay([str(log_path), "--out", str(tmp_path / "motion.avi")]) == 2
     assert "write a .gif or an .mp4 file, or name a folder for PNG frames" in capsys.readouterr().err
 
 
@@ -228,7 +228,7 @@ def test_mp4_pipes_raw_frames_to_ffmpeg(log_path, tmp_path, monkeypatch):
 
 def test_mp4_without_ffmpeg(log_path, tmp_path, monkeypatch, capsys):
     monkeypatch.setenv("PATH", str(tmp_path))
-    assert run_replay([str(log_path), "--out", str(tmp_path / "motion.mp4")]) == 1
+    assert run_replay([str(log_path), "--out", str(tmp_path / "motion.mp4")]) == 2
     err = capsys.readouterr().err.strip()
     assert err == "sim replay: no ffmpeg on PATH to write .mp4; use --out motion.gif or --out frames/ instead"
 
@@ -265,7 +265,7 @@ def run_view(argv: list[str]) -> int:
                                   ["--log", "LOG", "--episode", "0"]])
 def test_view_without_a_display_suggests_replay(argv, log_path, monkeypatch, capsys):
     monkeypatch.delenv("DISPLAY", raising=False)
-    assert run_view([str(log_path) if a == "LOG" else a for a in argv]) == 1
+    assert run_view([str(log_path) if a == "LOG" else a for a in argv]) == 3  # the machine has no display
     err = capsys.readouterr().err.strip()
     assert err == ("sim view: no display ($DISPLAY is not set); render the motion headless instead: "
                    "sim replay LOG --out motion.gif")
@@ -275,7 +275,7 @@ def test_view_with_an_unreachable_display_fails_cleanly(monkeypatch, capsys):
     """PyBullet's own GUI connect would end the process; the X probe answers first."""
     monkeypatch.setenv("DISPLAY", ":987")
     assert replay.display_problem() is not None
-    assert run_view([]) == 1
+    assert run_view([]) == 3
     assert "sim replay LOG --out motion.gif" in capsys.readouterr().err
 
 
@@ -285,7 +285,7 @@ def test_view_arguments(log_path, tmp_path, monkeypatch, capsys):
     assert capsys.readouterr().err.strip() == "sim view: --episode needs --log"
     assert run_view(["--log", str(log_path), "--condition", "5dof-grid"]) == 2
     assert "drop --condition/--task" in capsys.readouterr().err
-    assert run_view(["--log", str(log_path), "--episode", "9"]) == 1  # the log is checked before the display
+    assert run_view(["--log", str(log_path), "--episode", "9"]) == 2  # the log is checked before the display
     assert "no actions of episode 9" in capsys.readouterr().err
     for bad in (["--condition", "9dof"], ["--task", "swim"]):
         with pytest.raises(SystemExit):

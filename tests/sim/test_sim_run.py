@@ -236,8 +236,52 @@ def test_sim_run_killed_mid_run_resumes_bit_identically(how, tmp_path):
     (path,) = tmp_path.glob("humanoid-*.msgpack")
     assert len(records(path, "episode")) < episodes
     if how == signal.SIGTERM:  # the Ctrl-C way out: a message naming the way back
-        assert process.returncode == 1 and "--resume auto" in err
+        assert process.returncode == 130 and "--resume auto" in err
     resumed = subprocess.run(args + ["--resume", "auto"], capture_output=True, text=True, timeout=120)
     assert resumed.returncode == 0, resumed.stderr
     assert "resumed and learnt 14 episodes" in resumed.stdout
     assert read_run(path).returns == expected
+
+
+def _on_a_terminal(args: list[str], timeout: float = 120.0) -> tuple[str, str, int]:
+    """Run ``args`` with standard error on a pseudo-terminal of 120 x 40 (a progress bar needs
+    a size) and standard output on a pipe; returns what each showed and the exit status."""
+    import fcntl
+    import pty
+    import select
+    import struct
+    import termios
+
+    master, slave = pty.openpty()
+    fcntl.ioctl(slave, termios.TIOCSWINSZ, struct.pack("HHHH", 40, 120, 0, 0))
+    process = subprocess.Popen(args, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=slave)
+    os.close(slave)
+    shown, deadline = b"", time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if select.select([master], [], [], 0.2)[0]:
+            try:
+                chunk = os.read(master, 65536)
+            except OSError:  # the child closed the terminal
+                break
+            if not chunk:
+                break
+            shown += chunk
+        elif process.poll() is not None:
+            break
+    os.close(master)
+    out, _ = process.communicate(timeout=30)
+    return shown.decode(errors="replace"), out.decode(), process.returncode
+
+
+def test_sim_run_draws_a_progress_bar_on_a_terminal_and_none_in_a_pipe(tmp_path):
+    args = [sys.executable, "-m", "sim.cli"] + RUN_ARGS + ["--episodes", "3"]
+    shown, out, rc = _on_a_terminal(args + ["--log-dir", str(tmp_path / "tty")])
+    assert rc == 0 and "learnt 3 episodes" in out
+    bars = re.findall(r"5dof-grid crawl dcob seed 3: +(\d+)%\|[^|]*\| (\d)/3 \[[\d:]+<[\d:?]+, +[\d.?]+ ?(?:s/)?episode",
+                      shown)
+    assert bars and bars[-1] == ("100", "3"), shown  # elapsed < ETA, and the rate
+    assert "return " in shown and "pybullet build" not in shown
+    piped = subprocess.run(args + ["--log-dir", str(tmp_path / "pipe")], capture_output=True, text=True, timeout=120)
+    assert piped.returncode == 0 and piped.stderr == "", piped.stderr
+    quiet, _, rc = _on_a_terminal(args + ["--log-dir", str(tmp_path / "quiet"), "--quiet"])
+    assert rc == 0 and "episode" not in quiet, quiet

@@ -79,11 +79,42 @@ def test_a_sweep_on_a_dask_cluster(tmp_path, capsys):
 
 def test_sweep_bad_options_give_one_line_naming_the_fix(tmp_path, capsys):
     for args, message in ((["--conditions", "5dof-grid", "--methods", "grid5"], "did not run grid5 on 5dof-grid"),
-                          (["--conditions", "8dof-grid"], "unknown condition '8dof-grid'"),
-                          (["--conditions", "5dof-grid", "--runs", "0"], "runs must be at least 1")):
+                          (["--conditions", "8dof-grid"], "unknown condition '8dof-grid'")):
         assert main(["sweep", "--log-dir", str(tmp_path)] + args) == 2
         err = capsys.readouterr().err
         assert message in err and len(err.strip().splitlines()) == 1
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["sweep", "--conditions", "5dof-grid", "--runs", "0"], "argument --runs: must be at least 1, got 0"),
+    (["sweep", "--conditions", "5dof-grid", "--workers", "two"], "argument --workers: 'two' is not a whole number"),
+    (["run", "--condition", "5dof-grid", "--episodes", "-3"], "argument --episodes: must be at least 1, got -3"),
+    (["run", "--condition", "5dof-grid", "--max-episode-seconds", "nan"],
+     "argument --max-episode-seconds: must be a finite number > 0, got 'nan'"),
+    (["run", "--condition", "5dof-grid", "--physics-dt", "0"], "argument --physics-dt: must be a finite number > 0"),
+    (["run", "--condition", "5dof-grid", "--checkpoint-every", "0"], "argument --checkpoint-every: must be at least 1"),
+    (["run", "--condition", "5dof-grid", "--seed", "-1"], "argument --seed: must be at least 0, got -1"),
+    (["bench", "--humanoid", "--episodes", "0"], "argument --episodes: must be at least 1, got 0"),
+    (["replay", "log.msgpack", "--out", "m.gif", "--episode", "-2"], "argument --episode: must be at least 0"),
+    (["view", "--episode", "x"], "argument --episode: 'x' is not a whole number"),
+    (["table2", "--jsn"], "unrecognized arguments: --jsn"),
+])
+def test_bad_option_values_are_one_line_naming_the_option(argv, message, tmp_path, capsys):
+    with pytest.raises(SystemExit) as exit_:
+        main(argv + (["--log-dir", str(tmp_path)] if argv[0] in ("run", "sweep") else []))
+    err = capsys.readouterr().err
+    prefix = "sim: error: " if "unrecognized" in message else f"sim {argv[0]}: error: "  # the top parser's
+    assert exit_.value.code == 2 and err.count("\n") == 1 and err.startswith(prefix)
+    assert message in err, err
+    assert not list(tmp_path.iterdir())
+
+
+@pytest.mark.parametrize("command", [[], ["table2"], ["run"], ["sweep"], ["bench"], ["replay"], ["view"]])
+def test_help_states_the_exit_codes(command, capsys):
+    with pytest.raises(SystemExit):
+        main(command + ["--help"])
+    text = " ".join(capsys.readouterr().out.split())
+    assert "exit codes: 0 done, 2 bad input" in text and "3 device or run fault, 130 stopped by Ctrl-C" in text
 
 
 @pytest.mark.parametrize("command", ["run", "sweep", "bench", "bioloid", "replay", "view"])
