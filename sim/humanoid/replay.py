@@ -488,7 +488,7 @@ def display_problem() -> str | None:
     return None
 
 
-class _GuiMirror:
+class GuiMirror:
     """A GUI client with a kinematic copy of the robot, posed from the simulated world at every
     frame and paced to real time; the camera follows the torso from the side."""
 
@@ -583,7 +583,7 @@ def cmd_view(args: argparse.Namespace) -> int:
                   "sim replay LOG --out motion.gif", file=sys.stderr)
             return EXIT_FAULT
         try:
-            gui = _GuiMirror()
+            gui = GuiMirror()
             result = play(env, space, logged.actions if logged else [], gui, VIEW_FPS)
             if logged:
                 _report_playback("sim view", logged, result)

@@ -2,6 +2,7 @@
 HumanoidEnv action holding the target (same state and reward), with its episode ends."""
 from __future__ import annotations
 
+import math
 import subprocess
 import sys
 import warnings
@@ -16,7 +17,8 @@ from sim.conditions import CONTROL_PERIOD, DOF_COUPLINGS  # noqa: E402
 from sim.humanoid import model  # noqa: E402
 from sim.humanoid.env import HumanoidEnv  # noqa: E402
 from sim.humanoid.env import HoldTarget  # noqa: E402
-from sim.humanoid.gym_env import ENVS, DCOBHumanoidEnv, dof_hull  # noqa: E402
+from sim.humanoid import gym_env  # noqa: E402
+from sim.humanoid.gym_env import DEFAULT_ACTION_SECONDS, ENVS, DCOBHumanoidEnv, dof_hull  # noqa: E402
 
 # what check_env says of physical units and an unbounded state; anything else is a failure
 EXPECTED_WARNINGS = ("symmetric and normalized space", "minimum value is -infinity", "maximum value is infinity")
@@ -32,7 +34,7 @@ def test_import_sim_imports_neither_gymnasium_nor_pybullet():
 def test_one_id_per_task_and_dof_configuration_of_the_paper():
     assert ENVS == {"DCOBHumanoid-Crawl-3DoF-v0": (3, "crawl"), "DCOBHumanoid-Crawl-5DoF-v0": (5, "crawl"),
                     "DCOBHumanoid-Crawl-6DoF-v0": (6, "crawl"), "DCOBHumanoid-Crawl-7DoF-v0": (7, "crawl"),
-                    "DCOBHumanoid-Crawl4DoF-4DoF-v0": (4, "crawl-4dof"), "DCOBHumanoid-Turn-4DoF-v0": (4, "turn")}
+                    "DCOBHumanoid-CrawlLying-4DoF-v0": (4, "crawl-4dof"), "DCOBHumanoid-Turn-4DoF-v0": (4, "turn")}
     for env_id in ENVS:
         assert env_id in gym.registry
     # the "module:id" form imports this module itself
@@ -54,7 +56,11 @@ def test_action_box_is_the_hull_of_the_coupled_joint_ranges(n_dof):
 
 
 @pytest.mark.parametrize("env_id", sorted(ENVS))
-def test_passes_the_gymnasium_env_checker(env_id):
+def test_passes_the_gymnasium_env_checker(env_id, monkeypatch):
+    from sim.humanoid.replay import display_problem
+
+    if display_problem():  # the checker makes the env in every render mode; "human" needs a display
+        monkeypatch.setattr(DCOBHumanoidEnv, "metadata", {**DCOBHumanoidEnv.metadata, "render_modes": ["rgb_array"]})
     env = gym.make(env_id)
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
@@ -153,15 +159,82 @@ def test_rgb_array_render_changes_nothing_in_the_physics():
     ({"action_seconds": 0.007}, "whole number"),
     ({"action_seconds": 0.0}, "whole number"),
     ({"n_dof": 8}, "no 8-DoF"),
-    ({"render_mode": "human"}, "render_mode"),
+    ({"render_mode": "video"}, "render_mode"),
 ])
 def test_bad_settings_are_refused(kwargs, message):
     with pytest.raises(ValueError, match=message):
         DCOBHumanoidEnv(**{"n_dof": 5, "task": "crawl", **kwargs})
 
 
-def test_control_period_is_the_default_action():
-    env = DCOBHumanoidEnv(5, "crawl")
+def test_a_typical_dcob_action_is_the_default_step():
+    """0.1 s: T_F = g·‖Δq‖∞ with g in I_R = [0.05, 0.3] s/rad (Appendix C) for a few tenths of a rad."""
+    assert DEFAULT_ACTION_SECONDS == 0.1 and 0.05 * 0.3 <= DEFAULT_ACTION_SECONDS <= 0.3 * 0.5
+    env = gym.make("DCOBHumanoid-Crawl-5DoF-v0")
     env.reset()
-    assert env.step(np.zeros(5))[4]["seconds"] == pytest.approx(CONTROL_PERIOD)
+    assert env.step(np.zeros(5))[4]["seconds"] == pytest.approx(0.1)
+    assert env.unwrapped.periods == round(0.1 / CONTROL_PERIOD) == 20 and env.metadata["render_fps"] == 10
     env.close()
+
+
+def test_the_gymnasium_1x_idiom_and_the_old_id():
+    gym.register_envs(gym_env)  # a no-op that documents why the module is imported
+    env = gym.make("DCOBHumanoid-CrawlLying-4DoF-v0")
+    assert env.unwrapped.sim.task.name == "crawl-4dof"
+    env.close()
+    with pytest.warns(DeprecationWarning, match="Crawl4DoF-4DoF-v0 is now DCOBHumanoid-CrawlLying-4DoF-v0"):
+        old = gym.make("DCOBHumanoid-Crawl4DoF-4DoF-v0", action_seconds=0.05)
+    assert old.unwrapped.sim.task.name == "crawl-4dof" and old.unwrapped.periods == 10
+    old.close()
+
+
+def test_an_env_step_is_one_action_and_wrappers_count_them():
+    """RecordEpisodeStatistics' l is the number of actions; their seconds add up to the simulated
+    time (its t is wall-clock time, which is a different thing)."""
+    env = gym.wrappers.RecordEpisodeStatistics(gym.make("DCOBHumanoid-Crawl-5DoF-v0", action_seconds=0.5))
+    env.reset()
+    fold, steps, seconds = env.unwrapped.action_space.low, 0, 0.0
+    while True:
+        _, _, terminated, truncated, info = env.step(fold)
+        steps, seconds = steps + 1, seconds + info["seconds"]
+        if terminated or truncated:
+            break
+    assert info["episode"]["l"] == steps and seconds == pytest.approx(info["t"])
+    assert steps == math.ceil(info["t"] / 0.5 - 1e-9) and info["seconds"] <= 0.5  # the last may end early
+    env.close()
+
+
+def test_normalized_actions_map_onto_the_hull():
+    plain, unit = DCOBHumanoidEnv(5, "crawl"), DCOBHumanoidEnv(5, "crawl", normalize_actions=True)
+    low, high = dof_hull(5)
+    assert np.array_equal(unit.action_space.low, -np.ones(5)) and np.array_equal(unit.action_space.high, np.ones(5))
+    np.testing.assert_array_equal(unit.target(-np.ones(5)), low)
+    np.testing.assert_array_equal(unit.target(np.ones(5)), high)
+    np.testing.assert_allclose(unit.target(np.zeros(5)), (low + high) / 2, rtol=0, atol=1e-15)
+    np.testing.assert_array_equal(unit.target(np.full(5, 3.0)), high)  # clipped first
+    a = np.linspace(-0.8, 0.6, 5)
+    plain.reset()
+    unit.reset()
+    for _ in range(3):  # the same physics as the unnormalised env given the mapped target
+        x_plain, r_plain, *_ = plain.step(0.5 * ((1 - a) * low + (1 + a) * high))
+        x_unit, r_unit, *_ = unit.step(a)
+        assert np.array_equal(x_plain, x_unit) and r_plain == r_unit
+    plain.close()
+    unit.close()
+
+
+def test_observations_bound_the_quaternion_only():
+    env = DCOBHumanoidEnv(5, "crawl")
+    space = env.observation_space
+    assert np.array_equal(space.low[1:5], -np.ones(4)) and np.array_equal(space.high[1:5], np.ones(4))
+    assert np.isinf(np.delete(space.high, range(1, 5))).all() and np.isinf(np.delete(space.low, range(1, 5))).all()
+    obs, _ = env.reset()
+    assert np.linalg.norm(obs[1:5]) == pytest.approx(1.0) and space.contains(obs)
+    env.close()
+
+
+def test_human_render_mode_needs_a_display(monkeypatch):
+    monkeypatch.delenv("DISPLAY", raising=False)
+    assert "human" in DCOBHumanoidEnv.metadata["render_modes"]
+    with pytest.raises(ValueError, match=r"render_mode 'human' needs a display \(\$DISPLAY is not set\); "
+                                         "use render_mode='rgb_array'"):
+        DCOBHumanoidEnv(5, "crawl", render_mode="human")

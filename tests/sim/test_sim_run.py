@@ -181,7 +181,7 @@ def test_sim_run_says_a_complete_run_is_complete_and_refuses_to_redo_a_partial_o
     (["--condition", "5dof-grid", "--method", "grid5"], "did not run grid5 on 5dof-grid .*choose one of"),
     (["--condition", "5dof-grid", "--task", "swim"], "unknown task 'swim'; choose one of"),
     (["--method", "dcob"], "--condition is required"),
-    (["--condition", "5dof-grid", "--episodes", "0"], "episodes must be at least 1"),
+    (["--condition", "5dof-grid", "--action-records", "some"], "action records 'some': use all, none"),
     (["--condition", "5dof-grid", "--physics-dt", "0.003"], "must divide the control period.*--physics-dt"),
 ])
 def test_sim_run_bad_options_give_one_line_naming_the_fix(args, message, tmp_path, capsys):
