@@ -1,12 +1,13 @@
 """A user's robot description file, as ``identify`` and ``ir-calibrate`` write it.
 
 The tools edit the TOML table of a description (:func:`onboard.robot.description.description_data`)
-and write it back with :func:`dumps`, a small writer for the shapes a description uses (scalars,
-arrays, arrays of inline tables, one level of tables), so that the lean onboard install needs no
-TOML-writing dependency. A file is validated with onboard's own parser before it is written, and
-written atomically, so a crash or a bad edit never leaves a broken description behind. Comments of
-the original are not kept (tomllib drops them); the written file starts with a header saying where
-it came from.
+and write it back into the text of the description they edited, with tomlkit: only the values
+that changed are replaced, so the user's comments, order and alignment stay. Should that text not
+read back as the edited table (a layout tomlkit cannot update in place), :func:`dumps` writes
+the table plainly instead, without the comments, and the header says so. A file is validated
+with onboard's own parser before it is written, and written atomically, so a crash or a bad edit
+never leaves a broken description behind. The written file starts with a header (comment lines
+beginning ``# firmware-tools:``) saying which tool wrote it from what; a later write replaces it.
 
 Where it goes (:func:`target_path`): ``--out`` if given; else the user's own ``--robot`` file,
 updated in place; else, for a shipped robot, a copy in the current directory
@@ -21,8 +22,12 @@ import math
 import os
 import re
 import tempfile
+import tomllib
+from importlib import resources
 from pathlib import Path
 from typing import Any
+
+import tomlkit
 
 from firmware_tools.link import UsageError
 from onboard.robot import description as D
@@ -109,13 +114,64 @@ def target_path(robot: str, out: str | None) -> Path:
     return path
 
 
-def save(data: dict[str, Any], path: Path, header: tuple[str, ...]) -> D.RobotDescription:
-    """Validate ``data`` as a description, then write it to ``path`` atomically."""
+HEADER_MARK = "firmware-tools: "
+
+
+def _original_text(robot: str) -> str:
+    if robot in D.SHIPPED:
+        return resources.files("onboard.robot").joinpath(D.SHIPPED[robot]).read_text(encoding="utf-8")
+    return Path(robot).read_text(encoding="utf-8")
+
+
+def _update(container, data: dict[str, Any]) -> None:
+    """Set in the tomlkit ``container`` what differs from ``data``, in place: an array of tables
+    of the same length entry by entry, so the comments between its lines stay."""
+    for key in [k for k in container if k not in data]:
+        del container[key]
+    for key, value in data.items():
+        old = container.get(key)
+        if isinstance(value, dict) and isinstance(old, dict):
+            _update(old, value)
+        elif (isinstance(value, list) and isinstance(old, list) and len(old) == len(value)
+              and all(isinstance(v, dict) and isinstance(o, dict) for v, o in zip(value, old))):
+            for entry, new in zip(old, value):
+                _update(entry, new)
+        elif key not in container or _plain(old) != value:
+            container[key] = value
+
+
+def _plain(item: Any) -> Any:
+    return item.unwrap() if hasattr(item, "unwrap") else item
+
+
+def edit_text(original: str, data: dict[str, Any], header: tuple[str, ...]) -> str | None:
+    """``original`` with ``data``'s values and ``header`` put in, its comments kept; None when the
+    result would not read back as ``data``."""
+    kept = "".join(line for line in original.splitlines(keepends=True)
+                   if not line.startswith(f"# {HEADER_MARK}"))
+    try:
+        document = tomlkit.parse(kept)
+    except tomlkit.exceptions.ParseError:
+        return None
+    _update(document, data)
+    text = "".join(f"# {HEADER_MARK}{line}\n" for line in header) + tomlkit.dumps(document)
+    try:
+        return text if tomllib.loads(text) == data else None
+    except tomllib.TOMLDecodeError:
+        return None
+
+
+def save(data: dict[str, Any], path: Path, header: tuple[str, ...], edited: str | None = None) -> D.RobotDescription:
+    """Validate ``data`` as a description, then write it to ``path`` atomically: into the text of
+    the description ``edited`` (the ``--robot`` given) with its comments kept, when there is one."""
     try:
         robot = D.parse_description(data, str(path))
     except D.DescriptionError as exc:
         raise UsageError(f"not written: the edited description would be invalid: {exc}") from None
-    text = dumps(data, header)
+    text = edit_text(_original_text(edited), data, header) if edited is not None else None
+    if text is None:
+        text = dumps(data, [f"{HEADER_MARK}{line}" for line in header]
+                     + [f"{HEADER_MARK}the original's comments could not be kept"] * (edited is not None))
     directory = path.resolve().parent
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=directory)
     try:

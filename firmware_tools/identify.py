@@ -296,8 +296,8 @@ def cmd_identify(args, out: Out) -> int:
     new_data, result["changes"] = session.edited(data)
     stamp = datetime.now(timezone.utc).strftime("%Y-%m-%dT%H:%M:%SZ")
     header = (f"Robot description written by `firmware-tools identify` on {stamp} ({len(session.found)} servo(s) "
-              f"identified) from: {source}. The original's comments are not kept.",)
-    descfile.save(new_data, target, header)
+              f"identified) from: {source}.",)
+    descfile.save(new_data, target, header, edited=args.robot)
     result["written"] = str(target)
     out.data(result)
     out.line("changes:" if result["changes"] else "no changes: the servos are as described")

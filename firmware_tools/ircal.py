@@ -176,8 +176,9 @@ def cmd_ir_calibrate(args, out: Out) -> int:
         stamp = datetime.now(timezone.utc).strftime("%Y-%m-%dT%H:%M:%SZ")
         header = (f"Robot description written by `firmware-tools ir-calibrate` on {stamp} from: {source}.",
                   f"[ir_calibration] fitted to {len(points)} distances, {min(distances):g}..{max(distances):g} cm, "
-                  f"RMS {rms:.3g} {unit}, R² {r2:.4f}. The original's comments are not kept.")
-        descfile.save(dict(data, ir_calibration=dict(data["ir_calibration"], **calibration)), target, header)
+                  f"RMS {rms:.3g} {unit}, R² {r2:.4f}.")
+        descfile.save(dict(data, ir_calibration=dict(data["ir_calibration"], **calibration)), target, header,
+                      edited=args.robot)
         result["written"] = str(target)
     out.data(result)
     out.table(points, ["distance_cm", "raw_mean", "raw_std", "fitted_cm", "residual_cm"])

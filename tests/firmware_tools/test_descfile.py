@@ -87,3 +87,44 @@ def test_save_validates_and_writes_nothing_invalid(tmp_path):
     with pytest.raises(UsageError, match="not written.*a and b must be > 0"):
         descfile.save(broken, path, ())
     assert list(tmp_path.iterdir()) == []  # neither the file nor a temporary one
+
+
+def test_an_edit_keeps_the_users_comments_and_replaces_only_the_header(tmp_path):
+    mine = tmp_path / "mine.toml"
+    original = descfile._original_text("king-spider").replace(
+        'name = "king-spider"', 'name = "king-spider"   # my spider, the one with the bent leg')
+    mine.write_text(original)
+    data, _ = description_data(mine)
+    data["ir_calibration"]["a"] = 1.2345
+    data["servos"][3]["min_deg"] = -80
+    descfile.save(data, mine, ("first write",), edited=str(mine))
+    text = mine.read_text()
+    assert text.startswith("# firmware-tools: first write\n") and tomllib.loads(text) == data
+    assert "# my spider, the one with the bent leg" in text and "# Working ID layout (SPEC §4)" in text
+    changed = [line for line in text.splitlines()[1:] if line not in original.splitlines()]
+    assert len(changed) == 2 and any("min_deg = -80" in line for line in changed), changed
+    data["reward_gain"] = 2.0
+    descfile.save(data, mine, ("second write",), edited=str(mine))
+    again = mine.read_text()
+    assert again.count("# firmware-tools:") == 1 and again.startswith("# firmware-tools: second write\n")
+    assert "# my spider" in again and tomllib.loads(again)["reward_gain"] == 2.0
+
+
+def test_a_copy_of_a_shipped_description_keeps_its_comments(tmp_path):
+    data, _ = description_data("dinosaur")
+    descfile.save(data, tmp_path / "dino.toml", ("copied",), edited="dinosaur")
+    text = (tmp_path / "dino.toml").read_text()
+    shipped = descfile._original_text("dinosaur")
+    assert text == "# firmware-tools: copied\n" + shipped and same_description(load_description(tmp_path / "dino.toml"),
+                                                                                 load_description("dinosaur"))
+
+
+def test_an_edit_tomlkit_cannot_place_is_written_plainly_and_says_so(tmp_path):
+    data, _ = description_data("king-spider")
+    assert descfile.edit_text("this is = = not toml", data, ("h",)) is None
+    mine = tmp_path / "mine.toml"
+    mine.write_text("this is = = not toml")  # unreadable as a text to edit: the table is written whole
+    descfile.save(data, mine, ("h",), edited=str(mine))
+    text = mine.read_text()
+    assert text.startswith("# firmware-tools: h\n# firmware-tools: the original's comments could not be kept\n")
+    assert tomllib.loads(text) == data

@@ -116,7 +116,9 @@ def test_answers_on_a_terminal_are_written_to_a_user_description(vb, spawn, no_t
                                                                             round(-shipped.servos[5].min_rad, 6))
     untouched = {s.joint: s for s in shipped.servos if s.id not in (3, 5, 6)}
     assert all(joint[name] == servo for name, servo in untouched.items())
-    assert out.read_text().startswith("# Robot description written by `firmware-tools identify`")
+    text = out.read_text()
+    assert text.startswith("# firmware-tools: Robot description written by `firmware-tools identify`")
+    assert "# Working ID layout (SPEC §4)" in text  # the shipped description's comments are kept
 
 
 def test_q_keeps_the_answers_so_far_and_conflicts_are_refused(vb, spawn, no_torque, tmp_path):
