@@ -1,10 +1,19 @@
-"""``onboard bench``: per-decision latency of the fast core against the dense numpy
-reference, measured in the same run (these machines are shared and noisy, so the ratio is
-the figure to trust).
+"""``onboard bench``: per-decision latency of the fast core against two numpy versions of
+the same maths, measured in the same run (these machines are shared and noisy, so the ratio
+is the figure to trust).
 
-One decision is ``agent.step(R, x')``: NGnet features, the values of every action, the
-Boltzmann choice, the Q(λ) update and the planning of the next motion. States follow a
-random walk through the BF box; episodes of 200 actions reset the traces as a run would.
+* fast: ``agent.step(R, x')`` on the numba core: NGnet features, the values of every action,
+  the Boltzmann choice, the Q(λ) update and the planning of the next motion.
+* numpy (the fair reference, :class:`DenseDecision`): one decision as a compact vectorised
+  numpy program would write it: features, Q = φᵀθ, the Boltzmann choice (and wire fitting for
+  the WF methods), Peng's update with dense θ and z as whole-array operations, in place. It
+  leaves out what ``agent.step`` adds (input checks, the motion plan), so the speed-up
+  against it is, if anything, low.
+* twin: ``agent.step`` on :class:`onboard.reference.ReferenceCore`, the exact, deliberately
+  plain twin that the correctness tests check the kernels against; slow by design.
+
+States follow a random walk through the BF box; episodes of 200 actions reset the traces as
+a run would.
 """
 from __future__ import annotations
 
@@ -17,8 +26,8 @@ from typing import Callable
 
 import numpy as np
 
-from onboard import kernels
-from onboard.actions import ActionConfig
+from onboard import kernels, reference
+from onboard.actions import ActionConfig, ActionSpace
 from onboard.agent import Agent, AgentConfig
 from onboard.bfset import BFSet, grid_bfset
 from onboard.qlambda import QLambdaConfig
@@ -108,6 +117,99 @@ def _state_walk(problem: BenchProblem, bfset: BFSet, n: int, seed: int = 1) -> n
     return states
 
 
+class DenseDecision:
+    """The agent's decision and Peng's Q(λ) update as whole-array numpy operations (the fair
+    numpy reference; the same maths as :class:`onboard.reference.ReferenceCore` with exactly
+    its results, see the tests). ``step`` has ReferenceCore's signature; ``advance`` is a no-op.
+
+    The |K|×|A| arrays are allocated once and updated in place (``out=``): a fresh 1.4 MB
+    temporary per decision costs more in page faults than the arithmetic on it."""
+
+    def __init__(self, bfset: BFSet, space: ActionSpace, config: QLambdaConfig) -> None:
+        K, A = bfset.n_units, space.n_actions
+        self.space, self.lam = space, config.lam
+        self.index = np.asarray(bfset.state_indices)
+        self.centers, self.full = bfset.centers, bfset.cov_kind == "full"
+        self.inv_std, self.whitening, self.log_norm = bfset.evaluation_arrays
+        self.theta, self.trace, self.scratch = np.zeros((K, A)), np.zeros((K, A)), np.zeros((K, A))
+        self.grads = [np.zeros((K, A)), np.zeros((K, A))]  # this decision's and the running action's
+        self.wires = np.array(space.table, dtype=np.float64) if space.uses_wires else None
+        self.wire_trace = np.zeros_like(self.wires) if space.uses_wires else None
+        self.prev: tuple | None = None  # (grad, grad_wires, q_taken, q_max) of the running action
+
+    def features(self, x: np.ndarray) -> np.ndarray:
+        d = np.clip(x[self.index] - self.centers, -1e100, 1e100)  # eq. 1, log-domain as the kernels
+        z = np.einsum("kij,kj->ki", self.whitening, d) if self.full else d * self.inv_std
+        logits = self.log_norm - 0.5 * np.einsum("ki,ki->k", z, z)
+        phi = np.exp(logits - logits.max())
+        return phi / phi.sum()
+
+    def step(self, x: np.ndarray, tau: float, u: float, reward: float, gamma: float, alpha: float) -> int:
+        phi = self.features(x)
+        values = phi @ self.theta
+        index = reference.boltzmann(values, tau, u)  # eq. 6: exp, cumsum, one search
+        grad_wires = None
+        if self.wires is not None:
+            cfg = self.space.config
+            q_taken, grad_q, grad_wires = reference.wire_fitting(values, self.wires, self.wires[index].copy(),
+                                                                 cfg.wf_smoothing, cfg.wf_eps)
+            norm = math.sqrt(phi @ phi * (grad_q @ grad_q) + np.einsum("ij,ij->", grad_wires, grad_wires))
+            scale = min(1.0, cfg.wf_grad_clip / norm) if norm > 0 else 1.0
+            grad = np.multiply(phi[:, None], grad_q * scale, out=self.grads[0])
+            grad_wires = grad_wires * scale
+        else:
+            q_taken, grad = values[index], self.grads[0]
+            grad.fill(0.0)
+            grad[:, index] = phi
+        if self.prev is not None:
+            self._learn(reward + gamma * values.max(), gamma, alpha)
+        self.prev = (grad, grad_wires, q_taken, values.max())
+        self.grads.reverse()  # the next decision writes into the other buffer
+        return index
+
+    def _learn(self, target: float, gamma: float, alpha: float) -> None:
+        grad, grad_wires, q_taken, q_max = self.prev
+        decay = gamma * self.lam
+        self.theta += np.multiply(self.trace, alpha * (target - q_max), out=self.scratch)
+        self.theta += np.multiply(grad, alpha * (target - q_taken), out=self.scratch)
+        self.trace += grad
+        self.trace *= decay
+        np.minimum(self.trace, 1.0, out=self.trace)  # the replacing cap
+        if grad_wires is not None:
+            self.wires += alpha * (target - q_max) * self.wire_trace + alpha * (target - q_taken) * grad_wires
+            self.wire_trace += grad_wires
+            self.wire_trace *= decay
+            if self.space.method == "wf-dcob":
+                reference.project_dcob(self.space, self.wires)
+
+    def advance(self) -> None:
+        pass
+
+    def clear(self) -> None:
+        self.trace[:] = 0.0
+        if self.wire_trace is not None:
+            self.wire_trace[:] = 0.0
+        self.prev = None
+
+
+def measure_dense(dense: DenseDecision, agent: Agent, states: np.ndarray, rewards: np.ndarray,
+                  warmup: int) -> np.ndarray:
+    """Latencies (µs) of :meth:`DenseDecision.step` on the walk :func:`measure` times, with the
+    agent's α, τ and γ."""
+    rng, gamma = np.random.default_rng(3), agent.config.qlambda.gamma
+    latencies = np.full(len(states), math.nan)
+    clock = time.perf_counter
+    for i in range(len(states)):
+        if i % EPISODE_ACTIONS == 0:
+            dense.clear()
+        u = rng.random()
+        start = clock()
+        dense.step(states[i], agent.tau, u, rewards[i], gamma, agent.alpha)
+        latencies[i] = (clock() - start) * 1e6
+    latencies = latencies[warmup:]
+    return latencies[~np.isnan(latencies)]
+
+
 def measure(agent: Agent, states: np.ndarray, rewards: np.ndarray, warmup: int) -> np.ndarray:
     """Latencies (µs) of ``agent.step`` after ``warmup`` decisions."""
     latencies = np.empty(len(states))
@@ -153,7 +255,7 @@ def run(quick: bool = False, names: list[str] | None = None) -> dict:
         "machine": {"python": platform.python_version(), "platform": platform.platform(), "processor": platform.machine()},
         "configs": [],
     }
-    n_fast, n_ref = (300, 40) if quick else (3000, 300)
+    n_fast, n_dense, n_ref = (300, 100, 40) if quick else (3000, 1000, 300)
     for problem in problems():
         if names and problem.name not in names:
             continue
@@ -169,7 +271,12 @@ def run(quick: bool = False, names: list[str] | None = None) -> dict:
             entry[backend] = _summary(latencies)
             if backend == "fast":
                 entry["first_decision_us"] = first_decision(problem, bfset, states)
-        entry["speedup"] = entry["reference"]["p50_us"] / entry["fast"]["p50_us"]
+                dense = DenseDecision(bfset, agent.space, problem.qlambda)
+                walk = _state_walk(problem, bfset, n_dense + 1)
+                entry["numpy"] = _summary(measure_dense(dense, agent, walk, rewards[:n_dense + 1],
+                                                        warmup=min(100, n_dense // 4)))
+        entry["speedup"] = entry["numpy"]["p50_us"] / entry["fast"]["p50_us"]  # against the fair reference
+        entry["speedup_vs_twin"] = entry["reference"]["p50_us"] / entry["fast"]["p50_us"]
         entry["first_over_p50"] = entry["first_decision_us"] / entry["fast"]["p50_us"]
         report["configs"].append(entry)
     return report
@@ -177,13 +284,14 @@ def run(quick: bool = False, names: list[str] | None = None) -> dict:
 
 def format_table(report: dict) -> str:
     lines = [f"kernels warm-up (compile or cache load): {report['warm_up_s']:.2f} s",
-             f"{'config':32} {'BFs':>5} {'actions':>7} {'fast p50':>9} {'p99':>8} {'ref p50':>9} {'p99':>9} "
-             f"{'speedup':>8} {'1st/p50':>7}"]
+             "per decision, µs (p50 / p99); speed-up = numpy p50 / fast p50 (numpy: the same maths as whole-array "
+             "numpy operations; twin: the exact plain reference of the tests)",
+             f"{'config':32} {'BFs':>5} {'actions':>7} {'fast':>15} {'numpy':>15} {'speed-up':>8} {'twin':>15} "
+             f"{'vs twin':>7} {'1st/p50':>7}"]
     for c in report["configs"]:
-        lines.append(
-            f"{c['name']:32} {c['n_bfs']:5d} {c['n_actions']:7d} {c['fast']['p50_us']:8.1f}µ {c['fast']['p99_us']:7.1f}µ "
-            f"{c['reference']['p50_us']:8.1f}µ {c['reference']['p99_us']:8.1f}µ {c['speedup']:7.1f}× {c['first_over_p50']:6.2f}"
-        )
+        cells = [f"{c[k]['p50_us']:7.1f}/{c[k]['p99_us']:7.1f}" for k in ("fast", "numpy", "reference")]
+        lines.append(f"{c['name']:32} {c['n_bfs']:5d} {c['n_actions']:7d} {cells[0]:>15} {cells[1]:>15} "
+                     f"{c['speedup']:7.1f}× {cells[2]:>15} {c['speedup_vs_twin']:6.1f}× {c['first_over_p50']:7.2f}")
     return "\n".join(lines)
 
 

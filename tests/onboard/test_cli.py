@@ -47,9 +47,10 @@ def test_bench_quick_json_schema():
     (entry,) = report["configs"]
     assert entry["name"] == "king-spider-dcob"
     assert (entry["n_bfs"], entry["n_actions"]) == (243, 243)
-    for backend in ("fast", "reference"):
+    for backend in ("fast", "numpy", "reference"):
         assert entry[backend]["p50_us"] > 0 and entry[backend]["p99_us"] >= entry[backend]["p50_us"]
-    assert entry["speedup"] == pytest.approx(entry["reference"]["p50_us"] / entry["fast"]["p50_us"])
+    assert entry["speedup"] == pytest.approx(entry["numpy"]["p50_us"] / entry["fast"]["p50_us"])
+    assert entry["speedup_vs_twin"] == pytest.approx(entry["reference"]["p50_us"] / entry["fast"]["p50_us"])
 
 
 @pytest.mark.parametrize("argv", [["demo-toy", "--method", "nope"], ["demo-toy", "--episodes", "x"], ["frobnicate"]])

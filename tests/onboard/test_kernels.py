@@ -317,3 +317,31 @@ def test_long_episode_folds_the_trace_scale_and_stays_exact(method):
     scale = fast.core._trace[1][0]
     assert scale > 0.81**n_steps  # unfolded it would be 1e-119, below the 1e-100 floor
     assert_same_learned_state(fast, ref, f"after {n_steps} actions in one episode")
+
+
+@pytest.mark.parametrize("bf_kind", BF_KINDS)
+@pytest.mark.parametrize("method", METHODS)
+def test_the_bench_numpy_reference_computes_what_the_twin_does(method, bf_kind):
+    """``onboard bench``'s fair numpy reference is the same maths: on the same inputs it makes the
+    same choices, and θ, the trace and the wires agree with the exact twin (features unpruned)."""
+    from onboard.bench import DenseDecision
+
+    ref = make_agent(method, "reference", bf_kind=bf_kind)
+    ref.core.threshold = 0.0  # the dense reference keeps every feature
+    dense = DenseDecision(ref.bfset, ref.space, ref.config.qlambda)
+    rng = np.random.default_rng(17)
+    chosen = set()
+    for i in range(400):
+        if i % 60 == 0:
+            ref.core.clear()
+            dense.clear()
+        x, u, reward = rng.uniform(-1.5, 1.5, STATE_DIM), rng.random(), float(rng.normal())
+        a = ref.core.step(x, 0.3, u, reward, 0.9, 0.2)
+        ref.core.advance()
+        assert dense.step(x, 0.3, u, reward, 0.9, 0.2) == a, f"decision {i}"
+        chosen.add(a)
+    np.testing.assert_allclose(dense.theta, ref.core.theta, **TOL)
+    np.testing.assert_allclose(dense.trace, ref.core.trace, **TOL)
+    if ref.space.uses_wires:
+        np.testing.assert_allclose(dense.wires, ref.core.wires, **TOL)
+    assert len(chosen) > 10 and np.abs(dense.theta).max() > 0.1
