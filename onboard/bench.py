@@ -146,14 +146,15 @@ class DenseDecision:
 
     def step(self, x: np.ndarray, tau: float, u: float, reward: float, gamma: float, alpha: float) -> int:
         phi = self.features(x)
-        values = phi @ self.theta
+        # einsum, not BLAS: OpenBLAS would spread this over threads, and the fast core is one thread
+        values = np.einsum("k,ka->a", phi, self.theta)
         index = reference.boltzmann(values, tau, u)  # eq. 6: exp, cumsum, one search
         grad_wires = None
         if self.wires is not None:
             cfg = self.space.config
             q_taken, grad_q, grad_wires = reference.wire_fitting(values, self.wires, self.wires[index].copy(),
                                                                  cfg.wf_smoothing, cfg.wf_eps)
-            norm = math.sqrt(phi @ phi * (grad_q @ grad_q) + np.einsum("ij,ij->", grad_wires, grad_wires))
+            norm = math.sqrt(np.dot(phi, phi) * np.dot(grad_q, grad_q) + np.einsum("ij,ij->", grad_wires, grad_wires))
             scale = min(1.0, cfg.wf_grad_clip / norm) if norm > 0 else 1.0
             grad = np.multiply(phi[:, None], grad_q * scale, out=self.grads[0])
             grad_wires = grad_wires * scale
