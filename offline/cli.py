@@ -146,13 +146,16 @@ def _curves(args: argparse.Namespace) -> int:
             where = exc.filename if exc.filename is not None else args.out
             raise ValueError(f"{where}: {exc.strerror or exc}; check the path and its permissions") from exc
     print(f"{len(runs)} runs from {len(runs.conditions)} condition(s); wrote:")
+    for row in runs.evaluations.itertuples():
+        print(f"left out the evaluation log {row.path} (greedy episodes of {row.source} after {row.checkpoint_episode} "
+              f"episodes: return {row.mean_ret:.3f} ± {row.sd_ret:.3f} over {row.episodes})", file=sys.stderr)
     for path in paths:
         print(path)
     return 0
 
 
 def _export(args: argparse.Namespace) -> int:
-    from offline.logs import load_runs, write_csv
+    from offline.logs import write_csv
 
     runs = _load_runs_reporting_warnings(args.logs, actions=args.actions)
     try:
@@ -162,6 +165,25 @@ def _export(args: argparse.Namespace) -> int:
     print(f"{len(runs)} runs, {len(runs.episodes)} episodes; wrote:")
     for path in paths:
         print(path)
+    return 0
+
+
+def _compact(args: argparse.Namespace) -> int:
+    from offline.compact import compact_logs
+    from offline.logs import find_logs
+
+    try:
+        results = compact_logs([path for path, _ in find_logs(args.logs)], args.out)
+    except OSError as exc:
+        where = exc.filename if exc.filename is not None else args.out
+        raise ValueError(f"{where}: {exc.strerror or exc}; check the path and its permissions") from exc
+    for r in results:
+        dropped = ", ".join(f"{n} {kind}" for kind, n in sorted(r.dropped.items())) or "nothing"
+        cut = f" (the source is cut off: {r.problem})" if r.problem else ""
+        print(f"{r.target}: {r.kept} records kept, dropped {dropped}; {r.source_bytes / 1e6:.2f} MB -> "
+              f"{r.target_bytes / 1e6:.3f} MB{cut}")
+    total = sum(r.target_bytes for r in results)
+    print(f"{len(results)} logs compacted into {args.out} ({total / 1e6:.3f} MB in all)")
     return 0
 
 
@@ -178,6 +200,7 @@ def build_parser() -> argparse.ArgumentParser:
                "  offline alloc em --humanoid 5dof-dyn --samples 50000 --units 200 -o 5dof-dyn.msgpack\n"
                "  offline info bf.msgpack --json\n"
                "  offline curves logs/ --out report/\n"
+               "  offline compact logs/5dof-grid-crawl-*.msgpack --out notebooks/data/fig8/5dof-grid-crawl/\n"
                "  offline export logs/ --csv tables/ --actions\n"
                "Lists of bounds take '--low=-1,-2' or '--low -1,-2'.",
         formatter_class=argparse.RawDescriptionHelpFormatter,
@@ -257,7 +280,8 @@ def build_parser() -> argparse.ArgumentParser:
                     "(first-order low-pass per run, then mean ± 1 SD, Fig. 13), final_performance.png (mean ± SD "
                     "of each run's last-N-episode mean, Fig. 14), summary.csv and summary.md (with a bootstrap "
                     "95% interval of each method's difference to the best). Logs cut off mid-record are used up "
-                    "to their last complete record and reported.")
+                    "to their last complete record and reported. Evaluation logs (onboard eval, sim eval: no learning) are "
+                    "left out of the curves and listed, with their mean return, on standard error.")
     curves.add_argument("logs", nargs="+", type=Path, metavar="LOG_OR_DIR", help="run logs or directories of them")
     curves.add_argument("--out", type=Path, required=True, metavar="DIR", help="output directory (created)")
     curves.add_argument("--time-constant", type=positive_number, default=10.0, metavar="EPISODES",
@@ -281,6 +305,18 @@ def build_parser() -> argparse.ArgumentParser:
     export.add_argument("--csv", type=Path, required=True, metavar="DIR", help="output directory (created)")
     export.add_argument("--actions", action="store_true", help="also write actions.csv (large for long runs)")
     export.set_defaults(func=_export)
+    compact = sub.add_parser(
+        "compact", help="copy run logs with only their header and episode records (small enough for git)",
+        description="Write each run log (files, or directories searched recursively for *.msgpack) into --out under "
+                    "its own file name, in the same log format, keeping the header and the episode, resume and fault "
+                    "records and dropping action records and checkpoints; a last 'compacted' record names the "
+                    "source and its SHA-256. `offline curves`, offline.logs.load_runs and the notebooks read the "
+                    "result as they read the source (the action table is empty). A compact log has no checkpoint: "
+                    "it cannot be resumed or evaluated. An existing file in --out is replaced, never an input.")
+    compact.add_argument("logs", nargs="+", type=Path, metavar="LOG_OR_DIR", help="run logs or directories of them")
+    compact.add_argument("--out", type=Path, required=True, metavar="DIR",
+                         help="output directory (created); must not be an input's own folder")
+    compact.set_defaults(func=_compact)
     return parser
 
 

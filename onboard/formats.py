@@ -25,6 +25,7 @@ Run logs (``LogWriter`` / ``read_log``)
 """
 from __future__ import annotations
 
+import hashlib
 import os
 import secrets
 from collections.abc import Iterable
@@ -37,7 +38,7 @@ import numpy as np
 
 __all__ = [
     "FormatError", "NDARRAY_EXT", "pack", "unpack", "write_document", "read_document",
-    "LOG_FORMAT", "LOG_VERSION", "LogWriter", "LogContents", "read_log",
+    "LOG_FORMAT", "LOG_VERSION", "LogWriter", "LogContents", "read_log", "file_digest",
 ]
 
 NDARRAY_EXT = 1  # msgpack ext type code for numpy arrays; part of the on-disk format
@@ -112,6 +113,15 @@ def _read_bytes(path: Path, what: str) -> bytes:
         raise FormatError(f"{path}: file is empty (0 bytes), probably an interrupted write; "
                           f"delete it and regenerate the {what}")
     return data
+
+
+def file_digest(path: str | os.PathLike) -> str:
+    """The SHA-256 of a file's bytes (hex): what a log derived from another names it by."""
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
 
 
 # --------------------------------------------------------------------------------- documents
@@ -265,10 +275,12 @@ class LogWriter:
     cut off, then a ``{"type": "resume", "truncated_bytes": n}`` record is written; the
     original header is kept and the ``header`` argument is ignored. A log with garbage in
     the middle is not resumed (that would discard data): ``FormatError``. On a missing or
-    empty file, ``resume=True`` behaves like ``resume=False``.
+    empty file, ``resume=True`` behaves like ``resume=False``. A new log appears at ``path``
+    all at once, with its header and ``first_records`` (``(type, fields)`` pairs) on disk.
     """
 
-    def __init__(self, path: str | os.PathLike, header: dict | None = None, *, resume: bool = False):
+    def __init__(self, path: str | os.PathLike, header: dict | None = None, *, resume: bool = False,
+                 first_records: Iterable[tuple[str, dict]] = ()):
         self.path = Path(path)
         self._file = None
         exists = self.path.exists() and self.path.stat().st_size > 0
@@ -292,11 +304,16 @@ class LogWriter:
         if reserved:
             raise ValueError(f"header keys {sorted(reserved)} are reserved by the log format")
         record = {"type": "header", "format": LOG_FORMAT, "version": LOG_VERSION, **header}
-        data = pack(record)  # fail before creating the file
+        data = pack(record) + b"".join(pack({"type": kind, **fields}) for kind, fields in first_records)
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        self._file = open(self.path, "wb")
+        # Written aside, synced, then renamed: the log appears with its header and first records
+        # or not at all, whatever moment a kill -9 comes (a run's first record is its resumable checkpoint).
+        partial = self.path.with_name(self.path.name + ".partial")
+        self._file = open(partial, "wb")
         self._file.write(data)
         self._file.flush()
+        os.fsync(self._file.fileno())
+        os.replace(partial, self.path)
 
     @property
     def closed(self) -> bool:

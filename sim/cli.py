@@ -4,6 +4,8 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import math
+import os
 import sys
 
 from onboard.cliargs import EXIT_INTERRUPTED, Parser, positive_number, whole
@@ -27,17 +29,45 @@ def _table2(args: argparse.Namespace) -> int:
     return 0
 
 
+def _bioloid_option_problem(args: argparse.Namespace) -> str | None:
+    """What is wrong with ``sim bioloid``'s options (the option and the fix), or None."""
+    from sim.bioloid.robots import kit_name
+
+    try:
+        kit_name(args.robot)
+    except ValueError as exc:
+        return f"--robot {exc}"  # the message begins with the file or name
+    if not (math.isfinite(args.control_period) and 0 < args.control_period <= 10):
+        return f"--control-period {args.control_period}: give the seconds of physics per tick, 0–10 (0.1 for 10 Hz)"
+    if not (math.isfinite(args.wall_distance) and 0 < args.wall_distance < 10):
+        return f"--wall-distance {args.wall_distance}: give 0–10 m between the IR sensor and the wall"
+    if args.seed < 0:
+        return f"--seed {args.seed}: seeds are integers from 0"
+    if args.link_dir is not None and not os.path.isdir(args.link_dir):
+        return f"--link-dir {args.link_dir}: no such directory; create it, or leave --link-dir out"
+    return None
+
+
 def _bioloid(args: argparse.Namespace) -> int:
     from sim.bioloid.console import serve
     from sim.bioloid.faults import Faults
 
+    problem = _bioloid_option_problem(args)
     try:
         faults = Faults.from_spec(args.faults) if args.faults else Faults()
     except ValueError as exc:
-        print(f"sim bioloid: --faults: {exc}", file=sys.stderr)
+        problem = problem or f"--faults {args.faults}: {exc}"
+    if problem:
+        print(f"sim bioloid: {problem}", file=sys.stderr)
         return 2
-    return serve(args.robot, args.clock, args.control_period, args.wall_distance, faults, args.seed, args.link_dir,
-                 controller=args.controller)
+    try:
+        return serve(args.robot, args.clock, args.control_period, args.wall_distance, faults, args.seed,
+                     args.link_dir, controller=args.controller)
+    except OSError as exc:  # no pseudo-terminal, an unwritable link directory
+        print(f"sim bioloid: the virtual robot could not start: {exc}", file=sys.stderr)
+        return 3
+    except KeyboardInterrupt:  # Ctrl-C while it starts: stopped, as after it started
+        return 0
 
 
 def _bench(args: argparse.Namespace) -> int:
@@ -60,13 +90,19 @@ def _sweep(args: argparse.Namespace) -> int:
     return sweep_command(args)
 
 
+def _eval(args: argparse.Namespace) -> int:
+    from sim.commands import eval_command
+
+    return eval_command(args)
+
+
 def _run_options(parser: argparse.ArgumentParser, defaults: dict[str, str]) -> None:
     """The options of a run that ``sim run`` and ``sim sweep`` share (None: RunConfig's default)."""
     parser.add_argument("--max-episode-seconds", type=positive_number,
                         help="end each episode after this many simulated seconds (default: the task's 20 s; "
                              "smaller for quick checks)")
-    parser.add_argument("--physics-dt", type=positive_number, help="physics step in s; must divide the 5 ms control period "
-                                                         "(default: the world's step, 2.5 ms)")
+    parser.add_argument("--physics-dt", type=positive_number, help="physics step in s; must divide the 5 ms control "
+                                                                  "period (default: the world's step, 5 ms)")
     parser.add_argument("--action-records", metavar="WHICH",
                         help="episodes whose actions are logged: all, none, every-K, last-N, or a comma list "
                              f"(default: {defaults['action_records']}: the learning's progress and the acquired "
@@ -112,10 +148,15 @@ def build_parser() -> argparse.ArgumentParser:
         formatter_class=argparse.RawDescriptionHelpFormatter,
         epilog="examples:\n  sim bioloid --robot king-spider --clock realtime\n"
                "  sim bioloid --clock lockstep --faults drop=0.05,silent=13\n"
-               "  sim bioloid --controller cm5        # open the printed path with --link cm5 (57600 baud)",
+               "  sim bioloid --controller cm5        # open the printed path with --link cm5 (57600 baud)\n"
+               "  sim bioloid --robot my_robot.toml   # a robot description with a kit's servo and IR IDs\n\n"
+               "exit codes: 0 stopped by quit, Ctrl-C or SIGTERM (Ctrl-C is how it is meant to stop);\n"
+               "2 bad input (one line names the option and the fix); 3 the virtual robot could not start",
     )
-    bioloid.add_argument("--robot", choices=("king-spider", "dinosaur"), default="king-spider",
-                         help="which robot (default: king-spider)")
+    bioloid.add_argument("--robot", default="king-spider",
+                         help="king-spider, dinosaur, or a robot description .toml (a copy of "
+                              "onboard/robot/king_spider.toml, a user's own) with one kit's servo and IR sensor IDs: "
+                              "that kit is simulated (default: king-spider)")
     bioloid.add_argument("--clock", choices=("realtime", "lockstep"), default="realtime",
                          help="realtime: physics follows the wall clock; lockstep: one control period per sync "
                               "write (default: realtime)")
@@ -189,6 +230,11 @@ def build_parser() -> argparse.ArgumentParser:
                           "there is one (else a new run). The run's options come from the log; options given must "
                           "agree with it, except --episodes (which may extend it), --action-records and "
                           "--checkpoint-every")
+    run.add_argument("--agent", metavar="FILE",
+                     help="start from a learnt agent: an agent file of `onboard export`, or a run log (its last "
+                          "checkpoint), of the same condition, method and BF set. It keeps what it learnt (theta, "
+                          "wires), its episodes and the alpha and tau schedules start from 0; the log is "
+                          "<run name>-from-<FILE stem>, its header's agent_source names FILE, its SHA-256 and episode")
     _run_options(run, defaults)
     run.set_defaults(func=_run)
 
@@ -221,6 +267,28 @@ def build_parser() -> argparse.ArgumentParser:
     sweep.set_defaults(func=_sweep)
 
     from sim.humanoid import replay  # argument definitions only: no PyBullet until a command runs
+    evaluation = sub.add_parser(
+        "eval", help="run a humanoid run's learnt motion again, greedily and without learning",
+        description="Load the learner of a `sim run` / `sim sweep` log's last checkpoint (or --episode N's) and run "
+                    "--episodes greedy episodes in the run's own environment (condition, task, episode length, "
+                    "physics step): the action of highest Q at every decision (tau = 0; ties to the lowest action "
+                    "index), no update. Writes <run name>-eval-<UTC time>.msgpack into --log-dir, its header naming "
+                    "the source log, its SHA-256 and the checkpoint's episode, with every action recorded (for `sim "
+                    "replay`); prints each episode's return, end reason and length, and the mean ± SD of the returns. "
+                    "The physics is deterministic: every greedy episode of one checkpoint is the same.",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        epilog="examples:\n  sim eval logs/humanoid-5dof-grid-crawl-dcob-seed0-20260101T000000Z.msgpack\n"
+               "  sim eval logs/humanoid-5dof-grid-crawl-dcob-seed0-20260101T000000Z.msgpack --episode 500 --json")
+    evaluation.add_argument("log", help="a log of `sim run` or `sim sweep` with at least one checkpoint")
+    evaluation.add_argument("--episode", type=whole(0), metavar="N",
+                            help="the checkpoint after N learnt episodes (default: the log's last)")
+    evaluation.add_argument("--episodes", type=whole(1), default=5, metavar="K", help="greedy episodes to run (default: 5)")
+    evaluation.add_argument("--max-episode-seconds", type=positive_number,
+                            help="episode length in simulated seconds (default: the run's)")
+    evaluation.add_argument("--log-dir", default="logs", help="where the evaluation log goes (default: logs/)")
+    evaluation.add_argument("--json", action="store_true",
+                            help="print one JSON object (log, source, episodes, mean_return, sd_return) on stdout")
+    evaluation.set_defaults(func=_eval)
     replay.add_replay_arguments(sub.add_parser("replay", help=replay.REPLAY_HELP))
     replay.add_view_arguments(sub.add_parser("view", help=replay.VIEW_HELP))
     return parser

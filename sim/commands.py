@@ -14,12 +14,13 @@ from pathlib import Path
 from onboard import kernels
 from onboard.cliargs import EXIT_BAD_INPUT, EXIT_FAULT, EXIT_INTERRUPTED, EXIT_OK
 from onboard.formats import FormatError
+from onboard.learnt import LearntError
 from sim.experiment import RunConfig, RunError
 from sim.humanoid.runner import RunOutcome, execute, find_run, read_run
 from sim.progress import EpisodeBar, progress_bar
 
 RUN_OPTIONS = ("condition", "task", "method", "seed", "episodes", "max_episode_seconds", "physics_dt",
-               "action_records", "checkpoint_every")
+               "action_records", "checkpoint_every", "agent")
 
 
 def _interrupt(signum, frame) -> None:
@@ -30,6 +31,8 @@ def run_command(args: argparse.Namespace) -> int:
     given = {name: getattr(args, name) for name in RUN_OPTIONS if getattr(args, name) is not None}
     log_dir = Path(args.log_dir)
     try:
+        if args.resume not in (None, "auto") and args.agent:
+            raise RunError("--agent starts a new run and --resume LOG continues one; pass one of them")
         if args.resume not in (None, "auto"):
             config = dataclasses.replace(read_run(Path(args.resume)).config, **given)
         elif "condition" not in given:
@@ -43,7 +46,7 @@ def run_command(args: argparse.Namespace) -> int:
     progress = EpisodeBar(f"{config.condition} {config.task} {config.method} seed {config.seed}", quiet=args.quiet)
     try:
         outcome = execute(config, log_dir, args.resume, progress)
-    except (RunError, FormatError) as exc:
+    except (RunError, LearntError, FormatError) as exc:
         progress.close()
         return _usage("sim run", exc)
     except KeyboardInterrupt:
@@ -55,6 +58,28 @@ def run_command(args: argparse.Namespace) -> int:
         return EXIT_INTERRUPTED
     progress.close()
     print(_outcome_line(outcome))
+    return EXIT_OK
+
+
+def eval_command(args: argparse.Namespace) -> int:
+    import json
+
+    from onboard.learnt import summary_lines
+    from sim.humanoid.evaluate import evaluate
+
+    signal.signal(signal.SIGTERM, _interrupt)
+    try:
+        outcome = evaluate(Path(args.log), args.episode, args.episodes, Path(args.log_dir), args.max_episode_seconds)
+    except (RunError, LearntError, FormatError, ValueError) as exc:
+        return _usage("sim eval", exc)
+    except KeyboardInterrupt:
+        print("sim eval: stopped; the evaluation log keeps every complete episode", file=sys.stderr)
+        return EXIT_INTERRUPTED
+    if args.json:
+        print(json.dumps({"log": str(outcome.log), "source": args.log, **outcome.summary}))
+    else:
+        print(f"{outcome.log}: greedy episodes of {args.log}")
+        print("\n".join(summary_lines(outcome.summary)))
     return EXIT_OK
 
 

@@ -32,16 +32,18 @@ from importlib import metadata
 from pathlib import Path
 from typing import Callable, Literal
 
-from onboard.agent import Agent
+from onboard.agent import Agent, GreedyPolicy
 from onboard.formats import LogWriter, pack, read_log, unpack
+from onboard.learnt import check_fits, load_learnt
 from onboard.runlog import open_run_log, package_versions
+from sim.conditions import condition as find_condition, state_names
 from sim.experiment import ActionRecords, RunConfig, RunError
 from sim.humanoid.env import HumanoidEnv
 from sim.humanoid.episode import make_agent, run_episode
 from sim.humanoid.tasks import task as find_task
 
 END_REASONS = {"time": "time-limit", "return": "return-floor"}  # the words of onboard run's logs
-IDENTITY = ("condition", "task", "method", "seed")  # one log per such run in a log folder
+IDENTITY = ("condition", "task", "method", "seed", "agent")  # one log per such run in a log folder
 RESULT_FIELDS = IDENTITY + ("max_episode_seconds", "physics_dt")  # what else changes the returns
 
 Progress = Callable[[int, int, float], None]  # (episodes done, of total, the last return)
@@ -77,7 +79,7 @@ def make_env(config: RunConfig) -> HumanoidEnv:
     if config.max_episode_seconds is not None:
         task = dataclasses.replace(task, max_time=config.max_episode_seconds)
     try:
-        return HumanoidEnv(config.condition, task, physics_dt=config.physics_dt)
+        return HumanoidEnv(config.condition, task, physics_dt=config.physics_dt, visual=False)
     except ValueError as exc:  # a physics step that does not divide the control period
         raise RunError(f"{exc}; pick another --physics-dt") from None
 
@@ -87,6 +89,20 @@ def _make_agent(config: RunConfig) -> Agent:
         return make_agent(config.condition, config.method, config.seed)
     except FileNotFoundError as exc:  # an allocated BF set not generated yet
         raise RunError(str(exc)) from None
+
+
+def _starting_agent(config: RunConfig) -> tuple[Agent, dict]:
+    """A fresh learner, or with ``config.agent`` that agent (checked against the condition, the
+    method and the BF set) started over; and what the log header says of where it came from."""
+    if config.agent is None:
+        return _make_agent(config), {}
+    cond = find_condition(config.condition)
+    learnt = load_learnt(Path(config.agent))
+    bfset = cond.bfset()
+    check_fits(learnt, body=cond.name, state_names=state_names(cond.n_dof), what=f"the humanoid's {cond.name}",
+               method=config.method, bfset_digest=bfset.digest if bfset is not None else None)
+    learnt.agent.start_over()
+    return learnt.agent, {"agent_source": learnt.provenance()}
 
 
 def read_run(path: Path) -> LoggedRun:
@@ -110,7 +126,8 @@ def read_run(path: Path) -> LoggedRun:
 def find_run(config: RunConfig, log_dir: Path) -> LoggedRun | None:
     """The most advanced log of this run (IDENTITY) in ``log_dir``; RunError if it was run otherwise."""
     runs = [read_run(p) for p in sorted(Path(log_dir).glob(f"{config.name}-*.msgpack"))]
-    runs = [r for r in runs if all(getattr(r.config, k) == getattr(config, k) for k in IDENTITY)]
+    runs = [r for r in runs if all(getattr(r.config, k) == getattr(config, k) for k in IDENTITY)
+            and "evaluation" not in r.header]  # `sim eval` logs are named after the run they evaluate
     found = max(runs, key=lambda r: (r.saved, len(r.returns)), default=None)
     if found is not None:
         found.check(**{k: getattr(config, k) for k in RESULT_FIELDS})
@@ -148,6 +165,9 @@ def execute(config: RunConfig, log_dir: Path, resume: str | Path | None = None,
                            "--resume PATH), or pass another --log-dir")
     else:
         logged = read_run(Path(resume))
+        if "evaluation" in logged.header:
+            raise RunError(f"{logged.path} is an evaluation log (`sim eval`), not a learning run; pass the log of the "
+                           "run it evaluated")
         logged.check(**{k: getattr(config, k) for k in RESULT_FIELDS})
     if logged is None:
         return _learn(config, log_dir, None, progress)
@@ -159,13 +179,14 @@ def execute(config: RunConfig, log_dir: Path, resume: str | Path | None = None,
 def _learn(config: RunConfig, log_dir: Path, logged: LoggedRun | None, progress: Progress | None) -> RunOutcome:
     with make_env(config) as env:
         if logged is None:
-            agent = _make_agent(config)
+            agent, origin = _starting_agent(config)
             log = open_run_log(Path(log_dir), config.name, agent, condition=config.condition,
                                task=config.task, run=dataclasses.asdict(config), env=env.config.to_dict(),
-                               episodes=config.episodes, packages=_versions())
+                               episodes=config.episodes, packages=logged_versions(), **origin)
             returns: list[float] = []
         else:
-            agent = Agent.from_state_dict(logged.checkpoint, str(logged.path)) if logged.checkpoint else _make_agent(config)
+            agent = (Agent.from_state_dict(logged.checkpoint, str(logged.path)) if logged.checkpoint
+                     else _starting_agent(config)[0])
             _check_unchanged(logged, env, agent)
             log = LogWriter(logged.path, resume=True)  # trims a record cut off by the kill
             returns = list(logged.returns)
@@ -179,7 +200,7 @@ def _learn(config: RunConfig, log_dir: Path, logged: LoggedRun | None, progress:
                         raise RunError(f"{log.path}: episode {index} returns {ret!r} on resume, the log says "
                                        f"{returns[index]!r}; resume it with the package versions of its header")
                 else:
-                    returns.append(_logged_episode(env, agent, log, records.wanted(index, config.episodes)))
+                    returns.append(logged_episode(env, agent, log, records.wanted(index, config.episodes)))
                 if agent.episode % config.checkpoint_every == 0 or agent.episode == config.episodes:
                     log.write("checkpoint", episode=agent.episode, agent=agent.state_dict())
                     log.sync()
@@ -187,7 +208,8 @@ def _learn(config: RunConfig, log_dir: Path, logged: LoggedRun | None, progress:
     return RunOutcome(str(log.path), config, "new" if logged is None else "resumed", tuple(returns))
 
 
-def _logged_episode(env: HumanoidEnv, agent: Agent, log: LogWriter, with_actions: bool) -> float:
+def logged_episode(env: HumanoidEnv, agent: Agent | GreedyPolicy, log: LogWriter, with_actions: bool) -> float:
+    """Run one episode and log it: its action records if ``with_actions``, then its episode record."""
     index, alpha, tau = agent.episode, agent.alpha, agent.tau
 
     def record(t, x, decision, reward, seconds) -> None:
@@ -223,7 +245,7 @@ def _first_difference(ours: object, theirs: object, where: str = "") -> str | No
     return None if ours == theirs else f"{where or 'value'}: {theirs!r} in the log, {ours!r} here"
 
 
-def _versions() -> dict[str, str]:
+def logged_versions() -> dict[str, str]:
     return {**package_versions(), "pybullet": metadata.version("pybullet")}
 
 

@@ -67,6 +67,14 @@ def test_learning_curves_notebook_on_runs_shorter_than_last(toy_logs, tmp_path):
     assert "run logs from LOG_DIR" in text and text.count("image/png") == 3 and "fewer than 10 episodes" in text
 
 
+def test_learning_curves_notebook_on_compact_logs(toy_logs, tmp_path):
+    from offline.compact import compact_logs
+
+    compact_logs(toy_logs.paths, tmp_path)  # header and episode records only, as committed to notebooks/data/
+    text = _outputs(_execute("learning_curves.ipynb", {"DCOB_LOG_DIR": str(tmp_path)}))
+    assert "image/png" in text and "dcob" in text and "grid3" in text
+
+
 def test_bf_allocation_notebook(tmp_path):
     notebook = _execute("bf_allocation.ipynb", {"DCOB_NB_QUICK": "1"})
     text = _outputs(notebook)
@@ -77,7 +85,7 @@ def test_bf_allocation_notebook(tmp_path):
 def test_notebooks_are_stored_without_outputs(path):
     notebook = nbformat.read(path, as_version=4)
     tagged = [c for c in notebook.cells if "parameters" in c.metadata.get("tags", [])]
-    assert len(tagged) == 1 and "# Parameters" in tagged[0].source  # papermill's convention
+    assert len(tagged) == 1 and tagged[0].cell_type == "code"  # papermill's convention: one parameter cell
     for cell in notebook.cells:
         if cell.cell_type == "code":
             assert not cell.get("outputs") and cell.get("execution_count") is None
