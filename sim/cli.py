@@ -62,7 +62,7 @@ def _bioloid(args: argparse.Namespace) -> int:
         return 2
     try:
         return serve(args.robot, args.clock, args.control_period, args.wall_distance, faults, args.seed,
-                     args.link_dir, controller=args.controller)
+                     args.link_dir, controller=args.controller, gui=args.gui)
     except OSError as exc:  # no pseudo-terminal, an unwritable link directory
         print(f"sim bioloid: the virtual robot could not start: {exc}", file=sys.stderr)
         return 3
@@ -149,7 +149,8 @@ def build_parser() -> argparse.ArgumentParser:
         epilog="examples:\n  sim bioloid --robot king-spider --clock realtime\n"
                "  sim bioloid --clock lockstep --faults drop=0.05,silent=13\n"
                "  sim bioloid --controller cm5        # open the printed path with --link cm5 (57600 baud)\n"
-               "  sim bioloid --robot my_robot.toml   # a robot description with a kit's servo and IR IDs\n\n"
+               "  sim bioloid --robot my_robot.toml   # a robot description with a kit's servo and IR IDs\n"
+               "  sim bioloid --gui --clock realtime  # watch it in the PyBullet GUI (needs a display)\n\n"
                "exit codes: 0 stopped by quit, Ctrl-C or SIGTERM (Ctrl-C is how it is meant to stop);\n"
                "2 bad input (one line names the option and the fix); 3 the virtual robot could not start",
     )
@@ -165,8 +166,12 @@ def build_parser() -> argparse.ArgumentParser:
     bioloid.add_argument("--wall-distance", type=float, default=0.4,
                          help="distance from the IR sensor to the wall in metres (default: 0.4)")
     bioloid.add_argument("--faults", metavar="SPEC",
-                         help="faults at start, e.g. drop=0.1,corrupt=0.05,latency=0.002,silent=3+7")
+                         help="faults at start, e.g. drop=0.1,corrupt=0.05,latency=0.002,silent=3+7; late=P (or "
+                              "late_next=N) sends replies late_by seconds (default 0.1) late, past the client's timeout")
     bioloid.add_argument("--seed", type=int, default=0, help="seed of the sensor noise and faults (default: 0)")
+    bioloid.add_argument("--gui", action="store_true",
+                         help="show the robot live in the PyBullet GUI (needs a display: $DISPLAY; without one it "
+                              "says so and exits 2); closing the window stops it")
     bioloid.add_argument("--link-dir", help="directory for the stable device link (default: a new temporary one)")
     bioloid.add_argument("--controller", choices=("cm5", "cm5-manage-only"),
                          help="put a virtual CM-5 in front of the bus: it starts in manage mode, enters pass-through "

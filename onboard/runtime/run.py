@@ -31,6 +31,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import os
 import signal
 import sys
 import time
@@ -47,7 +48,7 @@ from onboard.qlambda import QLambdaConfig
 from onboard.robot import cm5
 from onboard.robot.description import SHIPPED, IRCalibration, RobotDescription, load_description
 from onboard.robot.protocol import LINK_BAUDS, CommError, DynamixelBus, PortError, ServoError
-from onboard.robot.robot import Robot
+from onboard.robot.robot import Robot, TorqueOff
 from onboard.runlog import open_run_log
 from onboard.runtime.keys import OperatorKeys, legend
 from onboard.runtime.loop import DeadlineClock, TickTimes
@@ -82,7 +83,7 @@ class RunConfig:
     clock: str = "lockstep"  # the virtual robot's clock; real robots always run in real time
     wall_distance: float = 0.4  # m, the virtual robot's start in front of the wall
     pose_seconds: float = 2.0
-    latency_ms: float | None = None  # the SDK's LATENCY_TIMER: 1 ms for a real port, 50 for the virtual robot
+    latency_ms: float | None = None  # the adapter's latency; None: its FTDI latency_timer (sysfs), 0 on a pty
     watchdog_ticks: int = 3  # consecutive failed ticks before the run stops
     max_temperature: int = 65  # °C: a servo this hot pauses learning (the AX-12 shuts down at 70)
     max_overloads_in_row: int = 3  # episodes in a row that an overload ends before their first action: the run stops
@@ -98,7 +99,15 @@ class RunFault(RuntimeError):
 
 
 def default_bfset(description: RobotDescription) -> BFSet:
+    """The BF set SkyAI used for the robot (``bf_grid`` of its description): 3 per DoF, either at
+    {−1.7, 0, 1.7} rad with σ 0.5 (the King Spider), or from the lower to the upper limit of each
+    DoF's sensed servo with σ 0.375 of the spacing (the Dinosaur, whose limits are narrow)."""
     n = description.n_dof
+    if description.bf_grid == "joint-limits":
+        low, high = description.sensed_limits()
+        return grid_bfset(low, high, [3] * n, state_indices=range(n), names=description.dof_names, state_dim=n,
+                          sigma=0.375 * (high - low) / 2,
+                          provenance={"method": "grid", "source": "SkyAI Bioloid Dinosaur file (ngnet_z_q5_3.dat)"})
     return grid_bfset([-1.7] * n, [1.7] * n, [3] * n, state_indices=range(n), names=description.dof_names,
                       state_dim=n, sigma=0.5, provenance={"method": "grid", "source": "SkyAI Bioloid 5-DoF file"})
 
@@ -128,6 +137,7 @@ class Runner:
         self.live = out.isatty() if hasattr(out, "isatty") else False
         self.status_shown = False  # the status line is on the terminal, without its newline
         self.log_kept = bool(cfg.resume)  # a new log is removed unless it gets an episode
+        self._torque_off: TorqueOff | None = None  # the last verified torque-off
 
     def say(self, text: str) -> None:
         """A whole line; on a terminal it replaces the status line being redrawn there."""
@@ -153,17 +163,21 @@ class Runner:
             return EXIT_OK
         except RunFault as exc:
             self.say(f"stopped: {exc}")
-            self.say(f"torque is off; fix the cause, then {self.next_step()}")
+            self.say(f"{self.safe_torque_off().describe()}; fix the cause, then {self.next_step()}")
             return EXIT_FAULT
         except (CommError, PortError, ServoError) as exc:  # outside an episode (set-up, initial pose)
             self.fault(exc)
             return EXIT_FAULT
+        except KeyboardInterrupt:  # Ctrl-C, SIGTERM: say what the torque-off achieved before leaving
+            self.say(self.safe_torque_off().describe())
+            raise
         finally:
             self.safe_torque_off()
 
     def _check_cycle(self) -> None:
         """Time the tick's bus work, holding the present pose (torque is still off)."""
-        timing = self.robot.time_cycle(self.robot.read_state())
+        with self.robot.patient():  # a lost reply costs its retries, which the figures then show
+            timing = self.robot.time_cycle(self.robot.read_state())
         ms = {key: timing[f"{key}_us"] / 1e3 for key in ("reads_p50", "write_p50", "cycle_p50", "cycle_p99")}
         free, bus = timing["free_fraction_p50"], self.robot.bus
         self.say(f"link cycle ({bus.link}, {bus.baud} baud): sensed joints + IR {ms['reads_p50']:.1f} ms, sync write "
@@ -174,22 +188,29 @@ class Runner:
                      "will run late; set the adapter's latency_timer to 1, lower the servos' return delay time, or use a "
                      "USB2Dynamixel/U2D2 at 1 Mbps")
 
-    def safe_torque_off(self) -> None:
-        for _ in range(3):  # best effort: the port may be gone
-            try:
-                self.robot.torque(False)
-                return
-            except (CommError, PortError, ServoError, OSError):
-                time.sleep(0.05)
+    def safe_torque_off(self) -> TorqueOff:
+        """Torque off, verified servo by servo (waiting for a re-plugged port); says so once
+        when the port has to come back, and names the servos that did not confirm."""
+        gone = not os.path.exists(self.robot.bus.port_name)
+        if gone and self._torque_off is not None and not self._torque_off.ok:
+            return self._torque_off  # waited for it already: once is enough
+        if gone:
+            self.say(f"the port {self.robot.bus.port_name} vanished: plug the cable back in within "
+                     f"{self.robot.replug_wait_s:.0f} s to switch the torque off, or switch the robot's power off")
+        self._torque_off = self.robot.torque_off()
+        if not self._torque_off.ok:
+            self.say(self._torque_off.describe())
+        return self._torque_off
 
     def fault(self, exc: Exception) -> None:
         self.say(f"fault: {exc}")
         self.log.write("fault", episode=self.agent.episode, error=type(exc).__name__, message=str(exc))
         self.checkpoint()
+        torque = self.safe_torque_off().describe()
         if self.log_kept:
-            self.say(f"torque is off; fix the cause, then {self.next_step()}")
+            self.say(f"{torque}; fix the cause, then {self.next_step()}")
         else:
-            self.say("torque is off; fix the cause, then run the same command again (no episode ran)")
+            self.say(f"{torque}; fix the cause, then run the same command again (no episode ran)")
 
     def next_step(self) -> str:
         """What to do once the cause of a fault is fixed."""
@@ -215,8 +236,9 @@ class Runner:
             robot.restore_torque_limits(self.max_torques)
         reward = CrawlReward(self.dt, self.description.reward_gain)
         distance = self.description.ir_calibration.distance
-        x = robot.read_state(alarms_ok=True)  # an alarm ends the episode at its first tick, like any other
-        ir_start = robot.read_ir()
+        with robot.patient():  # before the first tick: no deadline yet
+            x = robot.read_state(alarms_ok=True)  # an alarm ends the episode at its first tick, like any other
+            ir_start = robot.read_ir()
         reward(distance(ir_start))  # pre-warms the filter on the first reading
         self.clock.reset()
         times = TickTimes(period=self.dt)
@@ -224,9 +246,10 @@ class Runner:
         decision = agent.begin_episode(x)
         commanded = x
         t = action_start = 0.0
-        action_x, action_ir = x, []
+        action_x, action_ir, action_goals = x, [], []
         period = actions = failures = bus_errors = 0
         errors_before = robot.comm_errors  # every failed transaction, the retried ones too
+        stale_before = robot.stale_replies
         action_reward = ret = 0.0
         end = fault = ""
         while not end:
@@ -258,19 +281,22 @@ class Runner:
                 break
             compute_start = time.perf_counter()
             if period >= decision.motion.n_periods:
-                self._log_action(t, action_start, action_x, decision, action_reward, action_ir)
+                self._log_action(t, action_start, action_x, decision, action_reward, action_ir, action_goals)
                 decision = agent.step(action_reward, x)
                 actions += 1
-                action_reward, period, action_start, action_x, action_ir = 0.0, 0, t, x, []
+                action_reward, period, action_start, action_x, action_ir, action_goals = 0.0, 0, t, x, [], []
             commanded = decision.motion.target(period, x)
             compute = time.perf_counter() - compute_start
             write_start = time.perf_counter()
+            sent = None
             try:
                 robot.command(commanded)
+                sent = commanded.tolist()
             except (PortError, ServoError) as exc:
                 end, fault = self._failure(exc), str(exc)
             except CommError:
                 pass  # counted by the robot; the next tick sends the goals again
+            action_goals.append(sent)
             times.add(late, compute, bus_time + time.perf_counter() - write_start)
             if not end:
                 end, fault = self._poll_health()
@@ -283,11 +309,12 @@ class Runner:
         if end == "fell":
             action_reward -= cfg.fall_penalty
             ret -= cfg.fall_penalty
-        self._log_action(t, action_start, action_x, decision, action_reward, action_ir)
+        self._log_action(t, action_start, action_x, decision, action_reward, action_ir, action_goals)
         agent.end_episode(action_reward, x, terminal=end in TERMINAL_ENDS)
         summary = times.summary()
         self.log.write("episode", index=agent.episode - 1, ret=ret, steps=actions + 1, duration=t, end_reason=end,
-                       fault=fault, alpha=alpha, tau=tau, ir_start=ir_start, bus_errors=bus_errors, timing=summary,
+                       fault=fault, alpha=alpha, tau=tau, ir_start=ir_start, bus_errors=bus_errors,
+                       stale_replies=robot.stale_replies - stale_before, timing=summary,
                        temperatures=dict(self.temperatures))
         self.log_kept = True
         self.checkpoint()
@@ -343,7 +370,8 @@ class Runner:
 
     def _cool_down(self) -> str:
         hot = {i: c for i, c in self.temperatures.items() if c >= self.cfg.max_temperature}
-        self.say(f"servo(s) {hot} at or above {self.cfg.max_temperature} °C: torque is off so they can cool")
+        self.say(f"servo(s) {hot} at or above {self.cfg.max_temperature} °C, so that they can cool: "
+                 f"{self.safe_torque_off().describe()}")
         if self.cfg.auto_start:
             raise RunFault(f"overheating servos {sorted(hot)}; let them cool, then --resume")
         self.say("press [s] when they have cooled down to continue")
@@ -384,9 +412,13 @@ class Runner:
         self.clock.reset()
         return "" if typed == "pause" else typed
 
-    def _log_action(self, t: float, start: float, x, decision, reward: float, ir: list[int]) -> None:
+    def _log_action(self, t: float, start: float, x, decision, reward: float, ir: list[int],
+                    goals: list[list[float] | None]) -> None:
+        """``ir``: the IR readings of the action's ticks; ``goals``: the DoF targets each of its ticks
+        sent (None: the write failed). Read in order, an episode's ticks are reading, goals, reading,
+        goals, ..., reading: what ``sim replay`` needs to rebuild it on the virtual robot."""
         self.log.write("action", episode=self.agent.episode, t=start, x=x, action=decision.index, u=decision.u,
-                       R=reward, duration=t - start, ir=ir)
+                       R=reward, duration=t - start, ir=ir, goals=goals)
 
 
 def _interrupt(signum, frame) -> None:
@@ -602,25 +634,17 @@ def _run_virtual(cfg: RunConfig, description: RobotDescription, agent: Agent | G
         return _run_on(port, cfg, description, agent, log, keys, out, operator, runner)
 
 
-def _latency_ms(cfg: RunConfig) -> float:
-    """The SDK's LATENCY_TIMER, which sets the packet timeout of a reply that does not come."""
-    if cfg.latency_ms is not None:
-        return cfg.latency_ms
-    if cfg.port is None:
-        # On a pty the SDK busy-polls while the emulated bus and its physics share the CPU, and in
-        # lockstep a read after a sync write waits for a physics period: allow ~100 ms timeouts there.
-        return 50.0
-    # An FTDI adapter set to latency_timer 1; the USB-serial adapter of a CM-5's cable is often
-    # another chip whose buffering cannot be set: keep the SDK's own 16 ms there.
-    return 16.0 if cfg.link == "cm5" else 1.0
-
-
 def _run_on(port: str, cfg: RunConfig, description: RobotDescription, agent: Agent, log: formats.LogWriter,
             keys: OperatorKeys, out: TextIO, operator=None, runner: type[Runner] = Runner) -> int:
     if cfg.link == "cm5":
         print(f"link: CM-5/CM-510 on {port} at {cfg.baud} baud; entering pass-through, which needs the controller "
               f"in manage mode ({cm5.MANAGE_MODE_STEPS}); only a power cycle leaves pass-through", file=out, flush=True)
-    with DynamixelBus(port, cfg.baud, latency_ms=_latency_ms(cfg), link=cfg.link,
+    # On the lockstep virtual robot nothing is real time: long packet timeouts, and a tick's
+    # read is tried again whatever the time it took (TimeoutPolicy.tick_retry).
+    lockstep = cfg.port is None and cfg.clock == "lockstep"
+    with DynamixelBus(port, cfg.baud, latency_ms=cfg.latency_ms, link=cfg.link, lockstep=lockstep,
                       probe_ids=(description.servo_ids[0], description.ir_sensor_id)) as bus:
-        return runner(cfg, description, Robot(bus, description), agent, log, keys, out, operator).run()
+        print(f"link: {bus.timing.describe()}", file=out, flush=True)
+        robot = Robot(bus, description, tick_retry=bus.timing.tick_retry(description.control_period))
+        return runner(cfg, description, robot, agent, log, keys, out, operator).run()
 
