@@ -205,7 +205,8 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--method", choices=METHODS, help="action space (default: dcob; with --agent the agent's)")
     run.add_argument("--bf", help="BF-set file (default: SkyAI's 3^5 grid at {-1.7, 0, 1.7} rad, sigma 0.5)")
     run.add_argument("--episodes", type=int,
-                     help="episodes in the run, resumed ones included (default: 1; with --resume, the log's)")
+                     help="episodes in the run, resumed ones included (default: 80, the paper's King Spider protocol "
+                          "of Figs. 12-14, and [q] ends the run earlier; with --resume, the log's)")
     run.add_argument("--max-episode-seconds", type=float, help="episode time limit (default: 50)")
     run.add_argument("--seed", type=int, help="seed of the agent (default: 0)")
     run.add_argument("--log-dir", type=Path, help="where the run log goes (default: logs/)")

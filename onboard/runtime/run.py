@@ -71,7 +71,7 @@ class RunConfig:
     baud: int | None = None  # None: the link's own (1 000 000 direct, 57 600 through a CM-5)
     method: str | None = "dcob"  # None, with agent: the agent's
     bf: str | None = None  # BF-set file; None: SkyAI's 3⁵ grid at {−1.7, 0, 1.7} rad, σ = 0.5
-    episodes: int = 1
+    episodes: int = 80  # the paper's King Spider protocol: 80 episodes a run (Figs. 12-14)
     max_episode_seconds: float = 50.0
     return_floor: float = -40.0  # SkyAI ends an episode when Σr ≤ −40
     fall_penalty: float = 4.0
@@ -135,11 +135,15 @@ class Runner:
         self.overloaded = False  # the last episode ended by a servo overload
         self.stuck_in_row = 0  # episodes in a row that a servo overload ended before their first action was done
         self.live = out.isatty() if hasattr(out, "isatty") else False
+        self.status_shown = False  # the status line is on the terminal, without its newline
         self.log_kept = bool(cfg.resume)  # a new log is removed unless it gets an episode
         self._torque_off: TorqueOff | None = None  # the last verified torque-off
 
     def say(self, text: str) -> None:
-        print(text, file=self.out, flush=True)
+        """A whole line; on a terminal it replaces the status line being redrawn there."""
+        clear = "\r\033[K" if self.status_shown else ""
+        self.status_shown = False
+        print(f"{clear}{text}", file=self.out, flush=True)
 
     # ------------------------------------------------------------------ the run
     def run(self) -> int:
@@ -148,7 +152,7 @@ class Runner:
             self.max_torques = self.robot.read_max_torques()
             if self.clock.pace:  # lockstep: each sync write is a physics period, there is no cycle to time
                 self._check_cycle()
-            kernels.warm_up()  # compile before the robot is armed
+            kernels.warm_up(announce=self.say)  # compile before the robot is armed
             self.robot.torque(True)
             if self.keys.enabled:
                 self.say(legend())
@@ -314,7 +318,7 @@ class Runner:
                        temperatures=dict(self.temperatures))
         self.log_kept = True
         self.checkpoint()
-        self.say(f"\repisode {agent.episode - 1}: return {ret:7.3f}, {actions + 1} actions, {t:5.1f} s, "
+        self.say(f"episode {agent.episode - 1}: return {ret:7.3f}, {actions + 1} actions, {t:5.1f} s, "
                  f"ended by {end}{': ' + fault if fault else ''}; loop free "
                  f"{summary.get('free_fraction_p50', math.nan):.0%} of each period, {summary.get('overruns', 0)} "
                  f"overruns, {bus_errors} bus errors")
@@ -384,7 +388,8 @@ class Runner:
         recent = sorted(times.lateness[-100:])  # the last 10 s at 10 Hz
         late_p99 = 1e3 * recent[min(len(recent) - 1, int(0.99 * len(recent)))]
         hottest = max(self.temperatures.values(), default=math.nan)
-        print(f"\rep {episode:3d}  t {t:5.1f} s  return {ret:7.3f}  action {action:4d}  IR {distance:5.2f} "
+        self.status_shown = True
+        print(f"\r\033[Kep {episode:3d}  t {t:5.1f} s  return {ret:7.3f}  action {action:4d}  IR {distance:5.2f} "
               f"{self.description.ir_calibration.unit}  late p99 {late_p99:5.1f} ms  bus errors {bus_errors}  "
               f"hottest {hottest:4.0f} °C", end="", file=self.out, flush=True)
 

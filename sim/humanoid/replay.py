@@ -43,6 +43,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
+from onboard.cliargs import EXIT_BAD_INPUT, EXIT_FAULT, whole
 from onboard.formats import FormatError, read_log
 from sim.conditions import CONDITIONS, CONTROL_PERIOD
 from sim.humanoid.tasks import TASKS
@@ -516,7 +517,7 @@ def add_replay_arguments(parser: argparse.ArgumentParser) -> None:
     parser.formatter_class = argparse.RawDescriptionHelpFormatter
     parser.add_argument("log", help="a run log of `sim run`/`sim eval`, or of `onboard run`/`onboard eval` on the "
                                     "virtual robot")
-    parser.add_argument("--episode", type=int, metavar="N",
+    parser.add_argument("--episode", type=whole(0), metavar="N",
                         help="which episode (default: the last one whose actions the log holds)")
     parser.add_argument("--out", metavar="PATH", help="motion.gif, motion.mp4 or a folder such as frames/")
     parser.add_argument("--strip", metavar="PNG", help="one image of evenly spaced frames with their times")
@@ -527,6 +528,8 @@ def add_replay_arguments(parser: argparse.ArgumentParser) -> None:
                              f"{BIOLOID_FPS:g}, one per control tick, is also its most)")
     parser.add_argument("--size", type=_size, default=(320, 240), metavar="WxH",
                         help="image size in pixels (default: 320x240)")
+    parser.add_argument("--quiet", action="store_true",
+                        help="no progress bar (it is drawn only on a terminal anyway)")
     parser.set_defaults(func=cmd_replay)
 
 
@@ -560,9 +563,14 @@ def _replay_humanoid(args: argparse.Namespace) -> tuple[str, Recording]:
     with env:
         recording = _outputs(args, fps, sum(float(r.get("duration", 0.0)) for r in logged.actions),
                              TinyCamera(*args.size))
+        from sim.progress import progress_bar
+
+        bar = progress_bar(len(logged.actions), f"episode {logged.episode}", quiet=args.quiet, unit="action",
+                           iterable=logged.actions)
         try:
-            result = play(env, space, logged.actions, recording, fps)
+            result = play(env, space, bar, recording, fps)
         finally:
+            bar.close()
             recording.close()
     _report_playback("sim replay", logged, result)
     return (f"{result.frames} frames of episode {logged.episode} ({result.actions} actions, {result.seconds:.2f} s) "
@@ -610,15 +618,15 @@ def cmd_replay(args: argparse.Namespace) -> int:
 
     if not (args.out or args.strip):
         print("sim replay: give --out (a .gif, an .mp4 or a folder), --strip (a .png) or both", file=sys.stderr)
-        return 2
+        return EXIT_BAD_INPUT
     try:
         summary, recording = (_replay_bioloid if _is_onboard_log(args.log) else _replay_humanoid)(args)
     except (ReplayError, BioloidReplayError, FormatError) as exc:
         print(f"sim replay: {exc}", file=sys.stderr)
-        return 1
+        return EXIT_BAD_INPUT
     except OSError as exc:
         print(f"sim replay: cannot write {args.out or args.strip}: {exc.strerror or exc}", file=sys.stderr)
-        return 1
+        return EXIT_BAD_INPUT
     print(f"{args.out or args.strip}: {summary}")
     if recording.strip is not None:
         times = ", ".join(f"{t:.1f}" for t, _ in recording.strip.frames)
@@ -647,7 +655,7 @@ def display_problem() -> str | None:
     return None
 
 
-class _GuiMirror:
+class GuiMirror:
     """A GUI client with a kinematic copy of the robot, posed from the simulated world at every
     frame and paced to real time; the camera follows the torso from the side."""
 
@@ -712,17 +720,17 @@ def add_view_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--task", choices=list(TASKS),
                         help="whose start pose to show (default: the condition's crawl task; with --log: the log's)")
     parser.add_argument("--log", help="a run log written by `sim run`: replay one of its episodes")
-    parser.add_argument("--episode", type=int, metavar="N", help="with --log: which episode (default: the last)")
+    parser.add_argument("--episode", type=whole(0), metavar="N", help="with --log: which episode (default: the last)")
     parser.set_defaults(func=cmd_view)
 
 
 def cmd_view(args: argparse.Namespace) -> int:
     if args.episode is not None and args.log is None:
         print("sim view: --episode needs --log", file=sys.stderr)
-        return 2
+        return EXIT_BAD_INPUT
     if args.log is not None and (args.condition or args.task):
         print("sim view: with --log the condition and the task are the log's; drop --condition/--task", file=sys.stderr)
-        return 2
+        return EXIT_BAD_INPUT
     try:
         if args.log is not None:
             logged = load_episode(args.log, args.episode)
@@ -734,22 +742,22 @@ def cmd_view(args: argparse.Namespace) -> int:
             env = HumanoidEnv(args.condition or "5dof-grid", args.task)
     except (ReplayError, FormatError) as exc:
         print(f"sim view: {exc}", file=sys.stderr)
-        return 1
+        return EXIT_BAD_INPUT
     with env:
         problem = display_problem()
         if problem:
             print(f"sim view: no display ({problem}); render the motion headless instead: "
                   "sim replay LOG --out motion.gif", file=sys.stderr)
-            return 1
+            return EXIT_FAULT  # the machine, not the input
         try:
-            gui = _GuiMirror()
+            gui = GuiMirror()
             result = play(env, space, logged.actions if logged else [], gui, VIEW_FPS)
             if logged:
                 _report_playback("sim view", logged, result)
             gui.wait_closed()
-        except ReplayError as exc:
+        except ReplayError as exc:  # the GUI did not open
             print(f"sim view: {exc}", file=sys.stderr)
-            return 1
+            return EXIT_FAULT
         except KeyboardInterrupt:
             pass
     return 0

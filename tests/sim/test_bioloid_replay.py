@@ -126,15 +126,15 @@ def test_a_log_without_goal_positions_is_refused(log_path, tmp_path, capsys):
         return record
 
     old = rewrite(log_path, tmp_path / "old.msgpack", drop_goals)
-    assert run_replay([str(old), "--out", str(tmp_path / "m.gif")]) == 1
+    assert run_replay([str(old), "--out", str(tmp_path / "m.gif")]) == 2
     err = capsys.readouterr().err.strip()
     assert err.startswith("sim replay: ") and "have no goal positions" in err and len(err.splitlines()) == 1
 
 
 def test_a_missing_episode_and_too_many_frames_a_second(log_path, tmp_path, capsys):
-    assert run_replay([str(log_path), "--episode", "5", "--out", str(tmp_path / "m.gif")]) == 1
+    assert run_replay([str(log_path), "--episode", "5", "--out", str(tmp_path / "m.gif")]) == 2
     assert "no actions of episode 5; it has episodes 0–1" in capsys.readouterr().err
-    assert run_replay([str(log_path), "--fps", "25", "--out", str(tmp_path / "m.gif")]) == 1
+    assert run_replay([str(log_path), "--fps", "25", "--out", str(tmp_path / "m.gif")]) == 2
     assert "at most 10 frames a second" in capsys.readouterr().err
 
 
