@@ -142,18 +142,20 @@ class TableBus:
     writes follow the emulated bus's access rules, and every SYNC_WRITE is a lockstep tick."""
 
     link, baud = "replay", 0
+    retry = None  # the tables always answer: nothing to retry, nothing lost or stale
+    comm_errors = stale_replies = 0
 
     def __init__(self, world, control_period: float) -> None:
         self.world, self.control_period = world, control_period
         self.port_name = "the replayed world"
 
-    def read(self, dxl_id: int, field: tuple[int, int]) -> int:
+    def read(self, dxl_id: int, field: tuple[int, int], *, retry=None) -> int:
         address, size = field
         table = self.world.tables[dxl_id]
         with table.lock:
             return int.from_bytes(table.raw[address:address + size], "little")
 
-    def write(self, dxl_id: int, field: tuple[int, int], value: int) -> None:
+    def write(self, dxl_id: int, field: tuple[int, int], value: int, *, retry=None) -> None:
         from onboard.robot import ax
         from sim.bioloid.bus import write_bytes
 
