@@ -112,7 +112,7 @@ def test_sim_console_place_moves_the_wall(vb):
     assert ir_mean(vb) == pytest.approx(ir_value(0.2), abs=2)
     _apply(vb, "place 0.1")
     assert ir_mean(vb) == pytest.approx(ir_value(0.1), abs=2)
-    with pytest.raises(ValueError, match="wall distance"):
+    with pytest.raises(ValueError, match="distance from the AX-S1 to the wall"):
         _apply(vb, "place -1")
 
 

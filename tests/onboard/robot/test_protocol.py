@@ -103,8 +103,8 @@ def test_repeated_late_replies_never_give_a_wrong_value(king_spider_bus):
     """A third of the replies late, on reads of changing fields, pings and sync writes between
     them: every value returned is the one asked for, and the late ones are counted."""
     emulated, tables, faults = king_spider_bus
-    faults.late_by_s, faults.late_status, faults.seed = 0.03, 0.3, 1
-    with DynamixelBus(emulated.path, latency_ms=5) as bus:
+    faults.late_by_s, faults.late_status, faults.seed = 0.03, 0.3, 1  # past the pty's ≈ 26 ms timeout
+    with DynamixelBus(emulated.path, latency_ms=0) as bus:
         for k in range(40):
             dxl_id = 1 + k % 18
             tables[dxl_id].set_value("present_temperature", 30 + k % 20)
