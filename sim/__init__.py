@@ -8,6 +8,7 @@ The import itself stays where it is needed: ``sim``'s option parsing loads no Py
 from __future__ import annotations
 
 import contextlib
+import ctypes
 import importlib.abc
 import importlib.machinery
 import os
@@ -15,14 +16,17 @@ import sys
 
 
 @contextlib.contextmanager
-def _stderr_silenced():
-    sys.stderr.flush()
-    saved, devnull = os.dup(2), os.open(os.devnull, os.O_WRONLY)
+def c_output_silenced(fd: int):
+    """Keep what C code writes to file descriptor ``fd`` (1: stdout, 2: stderr) out of the
+    caller's output, C stdio's buffers included (they are not flushed when fd is no terminal)."""
+    (sys.stdout if fd == 1 else sys.stderr).flush()
+    saved, devnull = os.dup(fd), os.open(os.devnull, os.O_WRONLY)
     try:
-        os.dup2(devnull, 2)
+        os.dup2(devnull, fd)
         yield
     finally:
-        os.dup2(saved, 2)
+        ctypes.CDLL(None).fflush(None)
+        os.dup2(saved, fd)
         os.close(saved)
         os.close(devnull)
 
@@ -32,11 +36,11 @@ class _QuietLoader(importlib.abc.Loader):
         self.loader = loader
 
     def create_module(self, spec):
-        with _stderr_silenced():  # an extension module runs its initialisation (the banner) here
+        with c_output_silenced(2):  # an extension module runs its initialisation (the banner) here
             return self.loader.create_module(spec)
 
     def exec_module(self, module) -> None:
-        with _stderr_silenced():
+        with c_output_silenced(2):
             self.loader.exec_module(module)
 
 

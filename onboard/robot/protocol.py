@@ -261,12 +261,7 @@ class DynamixelBus:
         """Open the port again behind the same path (a re-plugged cable); PortError while it
         is not back. Through a CM-5 the controller is still in pass-through (only its power
         cycle leaves it), which ``open`` recognises."""
-        if self._open:
-            try:
-                self._port.closePort()
-            except _PORT_FAILURES:
-                pass
-            self._open = False
+        self.close()
         self.open()
 
     def _enter_pass_through(self) -> None:

@@ -32,15 +32,12 @@ the run-to-run noise (±10 %), so there was nothing to gain from a pair list.
 """
 from __future__ import annotations
 
-import contextlib
-import ctypes
-import os
-import sys
 from dataclasses import dataclass
 
 import numpy as np
 import pybullet as p
 
+from sim import c_output_silenced
 from sim.humanoid import model
 from sim.humanoid.control import Servos, ServoConfig
 
@@ -62,23 +59,6 @@ class PhysicsConfig:
             raise ValueError(f"dt: must be > 0 s, got {self.dt}")
         if self.solver not in SOLVERS:
             raise ValueError(f"solver: {self.solver!r}; choose one of {', '.join(SOLVERS)}")
-
-
-@contextlib.contextmanager
-def _c_stdout_silenced():
-    """Bullet prints two lines to the C-level stdout whenever the solver type is set (after every
-    resetSimulation, which forgets it); keep them out of the caller's output."""
-    libc = ctypes.CDLL(None)
-    sys.stdout.flush()
-    saved, devnull = os.dup(1), os.open(os.devnull, os.O_WRONLY)
-    try:
-        os.dup2(devnull, 1)
-        yield
-    finally:
-        libc.fflush(None)  # C stdio buffers when stdout is not a terminal
-        os.dup2(saved, 1)
-        os.close(saved)
-        os.close(devnull)
 
 
 def link_index(name: str) -> int:
@@ -107,7 +87,7 @@ class HumanoidWorld:
         p.setGravity(0, 0, -GRAVITY, physicsClientId=c)
         p.setPhysicsEngineParameter(fixedTimeStep=cfg.dt, numSolverIterations=cfg.solver_iterations, numSubSteps=0,
                                     deterministicOverlappingPairs=1, physicsClientId=c)
-        with _c_stdout_silenced():
+        with c_output_silenced(1):  # Bullet prints two lines whenever the solver type is set
             p.setPhysicsEngineParameter(constraintSolverType=SOLVERS[cfg.solver], physicsClientId=c)
         self.floor = p.createMultiBody(0, p.createCollisionShape(p.GEOM_PLANE, physicsClientId=c), physicsClientId=c)
         p.changeDynamics(self.floor, -1, lateralFriction=cfg.floor_friction, restitution=0.0, physicsClientId=c)
