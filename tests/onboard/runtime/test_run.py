@@ -499,7 +499,7 @@ def test_in_lockstep_the_cm5_link_changes_nothing_the_robot_does(tmp_path, proce
     runs = {}
     for link in ("direct", "cm5"):
         log_dir = tmp_path / link
-        proc = _onboard(tmp_path, "--link", link, "--auto-start", "--max-episode-seconds", "2", "--log-dir",
+        proc = _onboard(tmp_path, "--link", link, "--auto-start", "--episodes", "1", "--max-episode-seconds", "2", "--log-dir",
                         str(log_dir), name=link)
         processes.append(proc)
         assert proc.wait(timeout=WAIT_S) == 0, _stderr(tmp_path, link)
