@@ -131,10 +131,11 @@ def humanoid(condition: str = "5dof-grid", method: str = "dcob", episodes: int =
     two_process_wall = max(r["ended"] for r in side_by_side) - min(r["ended"] - r["wall_s"] for r in side_by_side)
     rtf = simulated / cpu
     physics_only = sum(r["physics_only_rtf"] for r in alone) / len(alone)
+    physics_share = sum(r["physics_share_of_learning"] for r in alone) / len(alone)
     report = {"condition": condition, "method": method, "seeds": 2, "episodes_per_seed": episodes,
               "physics_dt": alone[0]["physics_dt"], "mean_episode_s": simulated / (2 * episodes),
               "rtf_per_core": rtf, "physics_only_rtf": physics_only, "learning_to_physics_ratio": rtf / physics_only,
-              "rtf_wall_one_process": simulated / one_process_wall,
+              "physics_share_of_learning": physics_share, "rtf_wall_one_process": simulated / one_process_wall,
               "episodes_per_hour_per_core": 3600 * 2 * episodes / cpu,
               "full_episode_s": max_time, "full_episodes_per_hour_per_core": 3600 * rtf / max_time,
               "one_process_wall_s": one_process_wall, "two_process_wall_s": two_process_wall,
@@ -172,7 +173,8 @@ def humanoid_main(condition: str, method: str, episodes: int, as_json: bool) -> 
     print(f"real-time factor per core: {r['rtf_per_core']:.1f}x (simulated s per CPU s; "
           f"{r['rtf_wall_one_process']:.1f}x of wall time in one process)")
     print(f"physics alone (stepSimulation, the start pose held): {r['physics_only_rtf']:.1f}x; learning runs at "
-          f"{r['learning_to_physics_ratio']:.2f} of it (the agent and the Python around the physics take the rest)")
+          f"{r['learning_to_physics_ratio']:.2f} of it; inside the learning run the physics steps take "
+          f"{r['physics_share_of_learning']:.0%} of the time (the agent and the Python around them the rest)")
     print(f"episodes per hour per core: {r['episodes_per_hour_per_core']:,.0f} at the measured mean, "
           f"{r['full_episodes_per_hour_per_core']:,.0f} of full {r['full_episode_s']:g} s episodes")
     print(f"the same work in 2 processes: {r['two_process_speedup']:.2f}x the speed of 1 process "

@@ -32,6 +32,7 @@ the run-to-run noise (±10 %), so there was nothing to gain from a pair list.
 """
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass
 
 import numpy as np
@@ -79,6 +80,7 @@ class HumanoidWorld:
         self.body = self.floor = -1
         self.servos: Servos | None = None
         self.q = self.v = self.tau = np.zeros(model.N_JOINTS)
+        self.physics_seconds = 0.0
         self._base: tuple[tuple, tuple, tuple, tuple] = ((0.0,) * 3, (0.0, 0.0, 0.0, 1.0), (0.0,) * 3, (0.0,) * 3)
 
     def reset(self, pose: model.Pose) -> None:
@@ -124,9 +126,12 @@ class HumanoidWorld:
         self._base = (pos, orn, lin, ang)
 
     def step(self, q_target: np.ndarray) -> None:
-        """One physics step with the servos driving the joints towards ``q_target`` (17 angles)."""
+        """One physics step with the servos driving the joints towards ``q_target`` (17 angles);
+        ``physics_seconds`` adds up the wall time of the physics step alone (``sim bench``)."""
         self.servos.command(q_target, self.q, self.v, self.tau)
+        start = time.perf_counter()
         p.stepSimulation(physicsClientId=self.client)
+        self.physics_seconds += time.perf_counter() - start
         self.refresh()
 
     def base(self) -> tuple[tuple, tuple, tuple, tuple]:

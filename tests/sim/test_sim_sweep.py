@@ -131,6 +131,7 @@ def test_bench_humanoid_reports_the_speeds_and_the_projected_protocol(capsys):
     assert report["two_process_speedup"] > 0 and report["rtf_per_core"] > 0 and report["cores"] >= 1
     assert report["full_episodes_per_hour_per_core"] == pytest.approx(3600 * report["rtf_per_core"] / 20)
     assert report["learning_to_physics_ratio"] == pytest.approx(report["rtf_per_core"] / report["physics_only_rtf"])
+    assert 0 < report["physics_share_of_learning"] < 1
     # 8 panels (7 crawls and the turn): 3 methods each, Grid5 too in 4 of them; 5 runs of 1000 episodes
     ours, papers = report["protocol"], report["paper_protocol"]
     assert (ours["panels"], ours["runs"], ours["episodes"]) == (8, 28 * 5, 28 * 5 * 1000)
