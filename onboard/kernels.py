@@ -405,8 +405,9 @@ def warm_up(announce: Callable[[str], None] | None = None) -> None:
     """Compile (or load from numba's cache) every kernel with the agent's exact argument types.
 
     Loading from the cache takes about a second; compiling, on a fresh install, about 15 s.
-    ``announce`` (e.g. ``print``) is given :data:`COMPILING_NOTE` when the first kernel was
-    not in the cache (numba's ``stats.cache_misses``), so only a real compile is announced."""
+    ``announce`` (e.g. ``print``) is given :data:`COMPILING_NOTE` when this call has to compile
+    the first kernel (a new miss in numba's ``stats.cache_misses``), so only a real compile is
+    announced, once per process."""
     K, D, A, dim_u = 3, 2, 4, 3
     f8 = np.float64
     x = np.zeros(D)
@@ -416,8 +417,9 @@ def warm_up(announce: Callable[[str], None] | None = None) -> None:
     phi_val = np.zeros(K)
     scratch = np.zeros(max(K, A, D))
     for inv_std, whitening in ((np.ones((K, D)), np.zeros((0, 0, 0))), (np.zeros((0, 0)), np.ones((K, D, D)))):
+        misses = sum(ngnet_features.stats.cache_misses.values())
         nnz = ngnet_features(x, idx, centers, inv_std, whitening, np.zeros(K), f8(-np.inf), np.zeros(K), scratch, phi_idx, phi_val)
-        if announce is not None and ngnet_features.stats.cache_misses:
+        if announce is not None and sum(ngnet_features.stats.cache_misses.values()) > misses:
             announce(COMPILING_NOTE)
             announce = None
     theta = np.zeros((K, A))
