@@ -294,6 +294,7 @@ def test_reg_write_then_action(rig):
         assert rig.read(dxl_id, 44, 1)[0] == 0
     _, result, error = rig.raw(1, 5)  # addressed ACTION, nothing registered
     assert (result, error) == (COMM_SUCCESS, ERR_INSTRUCTION)
+    rig.sync()  # the status comes before the tick: wait until the bus has served the ACTION
     assert rig.ticks == 2
 
 
