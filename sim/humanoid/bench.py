@@ -10,28 +10,22 @@ from __future__ import annotations
 
 import time
 
-import pybullet as p
-
 from sim.humanoid.env import HumanoidEnv
 from sim.humanoid.episode import make_agent, run_episode
 
 
 def physics_only_rtf(env: HumanoidEnv, seconds: float = 5.0) -> float:
-    """Simulated seconds per CPU second of ``stepSimulation`` alone, the robot holding the start
-    pose of the task: the servos are commanded every step as in learning, but only the physics
-    step is timed."""
+    """Simulated seconds per second of ``stepSimulation`` alone (the world's ``physics_seconds``),
+    the robot holding the start pose of the task: the servos are commanded every step as in
+    learning, but only the physics step is timed."""
     env.reset()
     world = env.world
     pose = world.q.copy()
     steps = round(seconds / world.physics.dt)
-    cpu = 0.0
+    world.physics_seconds = 0.0
     for _ in range(steps):
-        world.servos.command(pose, world.q, world.v, world.tau)
-        start = time.process_time()
-        p.stepSimulation(physicsClientId=world.client)
-        cpu += time.process_time() - start
-        world.refresh()
-    return steps * world.physics.dt / cpu
+        world.step(pose)
+    return steps * world.physics.dt / world.physics_seconds
 
 
 def learning_speed(condition: str = "5dof-sprdmp", task: str | None = None, method: str = "dcob",

@@ -110,12 +110,12 @@ class HumanoidWorld:
                 p.resetBasePositionAndOrientation(self.body, (base[0], base[1], base[2] - lowest), (x, y, z, w),
                                                   physicsClientId=c)
         self.servos = Servos(self.servo_config, c, self.body, self._joints, cfg.dt)
-        self.refresh()
+        self._refresh()
         self.tau = np.zeros(model.N_JOINTS)
 
-    def refresh(self) -> None:
+    def _refresh(self) -> None:
         """Read the state after a physics step: joints in one batched call, the base in two, once
-        per step for everyone who asks (``step`` calls it; so must who steps the physics itself)."""
+        per step for everyone who asks."""
         c = self.client
         states = p.getJointStates(self.body, self._joints, physicsClientId=c)
         self.q = np.array([s[0] for s in states])
@@ -132,7 +132,7 @@ class HumanoidWorld:
         start = time.perf_counter()
         p.stepSimulation(physicsClientId=self.client)
         self.physics_seconds += time.perf_counter() - start
-        self.refresh()
+        self._refresh()
 
     def base(self) -> tuple[tuple, tuple, tuple, tuple]:
         """Torso position, quaternion (x, y, z, w; PyBullet's order), velocity and ω (world frame),
