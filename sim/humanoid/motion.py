@@ -21,6 +21,7 @@ One sample per control period Δt = 5 ms, the step at which the robot takes a co
 """
 from __future__ import annotations
 
+import dataclasses
 import math
 from functools import lru_cache
 from typing import Sequence
@@ -90,7 +91,8 @@ def humanoid_random_motion(n_samples: int, seed: int = 0, *, condition: str = "5
 
         data = sample_random_motion(step, reset, n_samples, np.random.default_rng(seed),
                                     velocity=lambda x, x_next, seconds: x_next[velocity])
+        physics = dataclasses.asdict(env.world.physics)  # the motion, and so the BFs, depend on the step
     return MotionData(data.x, data.u, data.v, data.notes,
-                      {**data.source, "robot": "humanoid", "condition": condition, "seed": seed,
+                      {**data.source, "robot": "humanoid", "condition": condition, "seed": seed, "physics": physics,
                        "sample_period": CONTROL_PERIOD, "hold": list(hold), "episode_time": episode_time,
                        "starts": list(starts), "command": command, "v": "velocity part of eq. 8 one period later"})

@@ -4,6 +4,7 @@ and v is the next period's velocity; a small EM on them gives a BF file that the
 tools and the 5dof-dyn condition read."""
 from __future__ import annotations
 
+import dataclasses
 import json
 
 import numpy as np
@@ -15,6 +16,7 @@ from sim import conditions
 from sim.conditions import CONTROL_PERIOD, joint_state_indices, velocity_state_indices
 from sim.humanoid.model import TORQUE_LIMIT
 from sim.humanoid.motion import dof_ranges, humanoid_random_motion
+from sim.humanoid.world import PhysicsConfig
 
 EPISODE = 100  # samples per episode at episode_time 0.5 s
 
@@ -30,6 +32,12 @@ def test_samples_have_the_shapes_of_the_5dof_state_and_are_finite(data):
     assert all(np.isfinite(a).all() for a in (data.x, data.u, data.v))
     assert np.abs(data.u).max() <= TORQUE_LIMIT + 1e-9  # ũ: the DoF torques the servos applied
     assert data.source["episodes"] == 4 and data.source["condition"] == "5dof-dyn"
+    assert data.source["physics"]["dt"] == PhysicsConfig().dt  # the motion depends on the step it was made at
+
+
+def test_the_shipped_dyn_bf_set_was_allocated_at_the_present_physics_step():
+    source = conditions.condition("5dof-dyn").bfset().provenance["data"]
+    assert source["physics"] == dataclasses.asdict(PhysicsConfig())
 
 
 def test_dof_ranges_keep_every_coupled_joint_in_its_range():
