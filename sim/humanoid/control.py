@@ -59,6 +59,7 @@ class Servos:
         self._beta = min(1.0, dt / config.torque_filter_time)
         self._tau_hat = np.zeros(n)
         self._u = np.zeros(n)
+        self._target = np.zeros(n)
         self._explicit = config.scheme == "explicit"
         # torque control needs the default velocity motors off; the implicit scheme replaces them each step
         p.setJointMotorControlArray(body, joints, p.VELOCITY_CONTROL, targetVelocities=[0.0] * n, forces=[0.0] * n,
@@ -72,8 +73,14 @@ class Servos:
             p.setJointMotorControlArray(self._body, self._joints, p.TORQUE_CONTROL, forces=self._u.tolist(),
                                         physicsClientId=self._client)
             return
-        self._tau_hat += self._beta * (tau - self._tau_hat)
-        target = (cfg.kp * (q_target - q) - self._tau_hat) / cfg.kd
+        tau_hat, target = self._tau_hat, self._target
+        np.subtract(tau, tau_hat, out=target)  # the same operations as τ̂ += β(τ − τ̂), v* = (Kp(q_D − q) − τ̂)/Kd,
+        target *= self._beta  # in buffers: this runs every physics step
+        tau_hat += target
+        np.subtract(q_target, q, out=target)
+        target *= cfg.kp
+        target -= tau_hat
+        target /= cfg.kd
         p.setJointMotorControlArray(self._body, self._joints, p.VELOCITY_CONTROL, targetVelocities=target.tolist(),
                                     forces=self._forces, physicsClientId=self._client)
 

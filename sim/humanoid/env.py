@@ -126,6 +126,7 @@ class HumanoidEnv:
     def run(self, motion: Motion) -> tuple[float, np.ndarray, bool, ActionInfo]:
         """Execute one action; returns (R, x', done, info)."""
         world, task, dof, dt = self.world, self.task, self.dof, self.world.physics.dt
+        step, base, from_joints, rate = world.step, world.base, dof.from_joints, task.rate  # the per-step calls
         terms = [0.0] * len(TERMS)
         charged = [False] * len(task.falls)
         lump = 0.0
@@ -135,11 +136,11 @@ class HumanoidEnv:
         while n < motion.n_periods and end is None:
             q_target = np.minimum(np.maximum(dof.joints(motion.target(n, x)), _LOWER), _UPPER)
             for _ in range(self.substeps):
-                world.step(q_target)
-                _, (qx, qy, qz, qw), lin, ang = world.base()
+                step(q_target)
+                _, (qx, qy, qz, qw), lin, ang = base()
                 ez = (2 * (qx * qz + qw * qy), 2 * (qy * qz - qw * qx))  # the body's z axis: the rotation's 3rd column
-                u = dof.dofs(world.tau)
-                rates = task.rate(lin, ang, ez, math.sqrt(u.dot(u)))
+                u = from_joints @ world.tau  # ũ of eq. 11
+                rates = rate(lin, ang, ez, math.sqrt(u.dot(u)))
                 terms = [a + r * dt for a, r in zip(terms, rates)]
                 if self._fall_links:
                     lump += self._charge_falls(charged)
@@ -161,6 +162,8 @@ class HumanoidEnv:
         """Advance the touch filters by one physics step; the penalties of the falls that began
         now, each at most once per action (r_fd of eq. 9 and 15), marking them in ``charged``."""
         touching = self.touch.update(self.world.touching(self._fall_links))
+        if not any(touching):
+            return 0.0
         penalty = 0.0
         for g, (fall, members) in enumerate(zip(self.task.falls, self._fall_groups)):
             if not charged[g] and any(touching[i] for i in members):

@@ -132,6 +132,26 @@ def _joints() -> tuple[Joint, ...]:
 
 LINKS: tuple[Link, ...] = _links()
 JOINTS: tuple[Joint, ...] = _joints()
+
+
+def _box_reach(shape: Shape) -> float:
+    """The farthest corner of a box shape from its link frame's origin."""
+    return math.dist((0.0, 0.0, 0.0), [abs(c) + h / 2 for c, h in zip(shape.xyz, shape.size)])
+
+
+def _reach_from_torso() -> dict[str, float]:
+    """For the torso and each link hinged on it with a box shape: how far (m) any point of the
+    link's collision box can get from the torso's centre of mass (its frame's origin), at any
+    joint angle: |joint origin| + the box's farthest corner from the joint (triangle inequality)."""
+    shapes = {link.name: link.shape for link in LINKS}
+    reach = {"torso": _box_reach(shapes["torso"])}
+    for joint in JOINTS:
+        if joint.parent == "torso" and shapes[joint.child].kind == "box":
+            reach[joint.child] = math.dist((0.0, 0.0, 0.0), joint.xyz) + _box_reach(shapes[joint.child])
+    return reach
+
+
+REACH_FROM_TORSO: dict[str, float] = _reach_from_torso()  # torso 0.073 m, head 0.092 m
 JOINT_NAMES: tuple[str, ...] = tuple(j.name for j in JOINTS)
 TOTAL_MASS = sum(link.mass for link in LINKS)
 

@@ -39,9 +39,15 @@ class TouchFilter:
     def reset(self) -> None:
         self._state = [(0.0, 0.0, 0.0, 0.0)] * self.n  # x[n-1], x[n-2], y[n-1], y[n-2] per link
         self.value = [0.0] * self.n
+        self._at_rest = True  # no contact since the reset: every state is exactly 0, and stays so without one
+        self._none = [False] * self.n
 
     def update(self, flags: list[float]) -> list[bool]:
         """Advance by one step with this step's flags; returns which links touch now."""
+        if self._at_rest:
+            if not any(flags):
+                return self._none
+            self._at_rest = False
         (b0, b1, b2), (a1, a2) = self._b, self._a
         for i, (x, (x1, x2, y1, y2)) in enumerate(zip(flags, self._state)):
             y = b0 * x + b1 * x1 + b2 * x2 - a1 * y1 - a2 * y2

@@ -32,6 +32,7 @@ the run-to-run noise (±10 %), so there was nothing to gain from a pair list.
 """
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import dataclass
 
@@ -45,6 +46,9 @@ from sim.humanoid.control import Servos, ServoConfig
 GRAVITY = 9.81
 SOLVERS = {"dantzig": p.CONSTRAINT_SOLVER_LCP_DANTZIG, "si": p.CONSTRAINT_SOLVER_LCP_SI}
 _LINK_INDEX = {"torso": -1, **{j.child: j.index for j in model.JOINTS}}  # URDF joint order = J0..J16
+# A link this far above the floor cannot touch it: the torso's height less the link's reach, with a
+# margin for Bullet's contact margin (contacts are reported a little before they close)
+_CLEAR_HEIGHT = {_LINK_INDEX[name]: reach + 0.005 for name, reach in model.REACH_FROM_TORSO.items()}
 
 
 @dataclass(frozen=True)
@@ -117,10 +121,9 @@ class HumanoidWorld:
         """Read the state after a physics step: joints in one batched call, the base in two, once
         per step for everyone who asks."""
         c = self.client
-        states = p.getJointStates(self.body, self._joints, physicsClientId=c)
-        self.q = np.array([s[0] for s in states])
-        self.v = np.array([s[1] for s in states])
-        self.tau = self.servos.applied(np.array([s[3] for s in states]))
+        q, v, _, tau = zip(*p.getJointStates(self.body, self._joints, physicsClientId=c))
+        self.q, self.v = np.array(q), np.array(v)
+        self.tau = self.servos.applied(np.array(tau))
         pos, orn = p.getBasePositionAndOrientation(self.body, physicsClientId=c)
         lin, ang = p.getBaseVelocity(self.body, physicsClientId=c)
         self._base = (pos, orn, lin, ang)
@@ -141,9 +144,13 @@ class HumanoidWorld:
 
     def touching(self, links: list[int]) -> list[float]:
         """1.0 for each link in contact with the floor (a contact point at distance ≤ 0), else 0.0.
-        One query per link: a robot lying on the floor has many contacts, and only these count."""
+        One query per link: a robot lying on the floor has many contacts, and only these count;
+        none for a link whose whole shape is above the floor (the torso and the head, by their
+        reach from the torso's centre), which is what an upright robot's steps are."""
         c, body, floor = self.client, self.body, self.floor
-        return [float(any(pt[8] <= 0.0 for pt in p.getContactPoints(body, floor, linkIndexA=link, physicsClientId=c)))
+        height = self._base[0][2]
+        return [0.0 if height > _CLEAR_HEIGHT.get(link, math.inf) else
+                float(any(pt[8] <= 0.0 for pt in p.getContactPoints(body, floor, linkIndexA=link, physicsClientId=c)))
                 for link in links]
 
     def close(self) -> None:

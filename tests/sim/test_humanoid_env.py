@@ -28,6 +28,7 @@ from sim.humanoid.bench import learning_speed
 from sim.humanoid.env import HumanoidEnv
 from sim.humanoid.episode import make_agent, run_episode
 from sim.humanoid.tasks import TERMS, FallPenalty, task
+from sim.humanoid import world as world_module
 from sim.humanoid.world import PhysicsConfig
 
 STEP_TOLERANCE = 0.3
@@ -287,6 +288,39 @@ def test_fall_events_do_not_depend_on_the_step(seed):
     assert [k for k, _ in coarse[:2]] == [k for k, _ in fine[:2]]
     assert max(abs(a - b) for (_, a), (_, b) in zip(coarse[:2], fine[:2])) <= FALL_TIME_TOLERANCE
     assert abs(len(coarse) - len(fine)) <= 1
+
+
+def test_skipping_the_contact_queries_of_an_upright_robot_changes_nothing(monkeypatch):
+    """The world does not ask Bullet for the torso's and head's contacts while the torso is
+    higher than they reach (REACH_FROM_TORSO): a rollout that stands, falls and flails gives
+    bit-identical returns and falls with every query made."""
+    script = random_script("5dof-grid", 1)
+    queries = []
+    real_query = world_module.p.getContactPoints
+
+    def counted(*args, **kwargs):
+        queries.append(1)
+        return real_query(*args, **kwargs)
+
+    def rollout() -> tuple[list, int]:
+        queries.clear()
+        with HumanoidEnv("5dof-grid", "crawl") as env:
+            x, actions, k = env.reset(), [], 0
+            while env.t < 3.0 - 1e-9:
+                g, q_trg = script[k % len(script)]
+                reward, x, done, info = env.run(bftrans(x, 5, g, q_trg))
+                actions.append((reward, info.falls))
+                k += 1
+                if done:
+                    break
+            return actions, len(queries)
+
+    monkeypatch.setattr(world_module.p, "getContactPoints", counted)
+    skipped, asked = rollout()
+    monkeypatch.setattr(world_module, "_CLEAR_HEIGHT", {})
+    every, asked_all = rollout()
+    assert skipped == every and any(falls for _, falls in every)
+    assert 0 < asked < asked_all, (asked, asked_all)  # some steps were upright, some not
 
 
 @pytest.mark.slow

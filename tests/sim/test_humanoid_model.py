@@ -133,3 +133,29 @@ def test_couplings_map_both_ways(n_dof):
     skewed = joints.copy()
     skewed[j] += sign * 0.4
     assert m.dofs(skewed)[0] == pytest.approx(q[0] + 0.4 / len(groups[0]))
+
+
+def _random_quaternion(rng: np.random.Generator) -> tuple[float, float, float, float]:
+    q = rng.normal(size=4)
+    return tuple(q / np.linalg.norm(q))
+
+
+@pytest.mark.parametrize("name", ["torso", "head"])
+def test_reach_from_the_torso_bounds_every_pose(world, name):
+    """REACH_FROM_TORSO (what lets the world skip contact queries of an upright robot) is an
+    upper bound on how far below the torso's centre of mass the link's shape can reach, and a
+    tight one: over random orientations and joint angles the deepest point comes within 5 %."""
+    rng = np.random.default_rng(7)
+    c, body, link, height = world.client, world.body, link_index(name), 0.5
+    deepest = 0.0
+    try:
+        for _ in range(400):
+            p.resetBasePositionAndOrientation(body, (0.0, 0.0, height), _random_quaternion(rng), physicsClientId=c)
+            for j in model.JOINTS:
+                p.resetJointState(body, j.index, rng.uniform(j.lower, j.upper), physicsClientId=c)
+            (gap,) = {pt[8] for pt in p.getClosestPoints(body, world.floor, 1.0, linkIndexA=link, physicsClientId=c)}
+            deepest = max(deepest, height - gap)
+    finally:
+        world.reset(model.POSES["standing"])
+    assert deepest <= model.REACH_FROM_TORSO[name]
+    assert deepest >= 0.95 * model.REACH_FROM_TORSO[name]
