@@ -11,7 +11,10 @@ bootstrap interval over runs (:func:`offline.stats.bootstrap_difference`); its v
 
 - **holds** when the interval lies on the claimed side of zero,
 - **holds in direction only** when the difference does but the interval straddles zero,
-- **does not hold** otherwise.
+- **does not hold** otherwise;
+- **not informative** when every run of the panel ended each of its last episodes at the
+  return floor (the task's −40): the returns then differ only by how far the last action
+  overshot the floor, which says nothing about the methods (see :func:`at_the_floor`).
 
 "Learns fastest" and "converges faster" use the first episode at which a method's low-passed
 (Figs. 12–13) mean over runs passes ``fraction`` of the way from the panel's start (the mean of
@@ -33,6 +36,8 @@ from offline.logs import LogWarning, Runs, load_runs
 from offline.stats import bootstrap_difference
 
 HOLDS, DIRECTION, FAILS, UNTESTED = "holds", "holds in direction only", "does not hold", "not run"
+AT_FLOOR = "not informative (every run at the return floor)"
+FLOOR_END = "return-floor"  # the end reason of an episode cut off below the task's minimum return
 
 
 @dataclass(frozen=True)
@@ -112,6 +117,15 @@ def learning_speed(runs: Runs, last: int = 10, time_constant: float = 10, fracti
     return float(mark), first
 
 
+def at_the_floor(runs: Runs, last: int = 10) -> bool:
+    """Whether every run's last ``last`` episodes all ended at the return floor."""
+    episodes = runs.episodes
+    if episodes.empty or "end_reason" not in episodes:
+        return False
+    tail = episodes.sort_values("episode").groupby("run").tail(last)
+    return bool((tail["end_reason"] == FLOOR_END).all())
+
+
 @dataclass(frozen=True)
 class Claim:
     """"``a`` beats ``b``" in ``panels`` (``at_least``: "is no worse than")."""
@@ -132,17 +146,20 @@ def claims_table(panels: Mapping[str, Runs], claims: Sequence[Claim], last: int 
         for name in claim.panels:
             runs = panels.get(name)
             diff, low, high = compare(runs, claim.a, claim.b, last, n_boot=n_boot) if runs else (np.nan,) * 3
+            said = verdict(diff, low, high, at_least=claim.at_least)
+            if said != UNTESTED and at_the_floor(runs, last):
+                said = AT_FLOOR
             rows.append({"claim": claim.name, "panel": name, "comparison": f"{claim.a} {'≥' if claim.at_least else '>'} "
-                         f"{claim.b}", "diff": diff, "ci_low": low, "ci_high": high,
-                         "verdict": verdict(diff, low, high, at_least=claim.at_least)})
+                         f"{claim.b}", "diff": diff, "ci_low": low, "ci_high": high, "verdict": said})
     return pd.DataFrame(rows, columns=["claim", "panel", "comparison", "diff", "ci_low", "ci_high", "verdict"])
 
 
 def overall(verdicts: Iterable[str]) -> str:
     """A claim over several panels: holds if it holds in each, in direction if each points its way."""
-    tested = [v for v in verdicts if v != UNTESTED]
+    verdicts = list(verdicts)
+    tested = [v for v in verdicts if v not in (UNTESTED, AT_FLOOR)]
     if not tested:
-        return UNTESTED
+        return AT_FLOOR if AT_FLOOR in verdicts else UNTESTED
     if all(v == HOLDS for v in tested):
         return HOLDS
     return DIRECTION if all(v in (HOLDS, DIRECTION) for v in tested) else FAILS

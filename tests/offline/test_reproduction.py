@@ -91,6 +91,21 @@ def test_paper_claims_of_a_panel():
     assert rp.overall([rp.HOLDS, rp.FAILS]) == rp.FAILS and rp.overall([rp.UNTESTED]) == rp.UNTESTED
 
 
+def test_a_panel_whose_runs_all_end_at_the_return_floor_is_not_informative():
+    """Returns just below −40 differ by the last action's overshoot: the claim gets no verdict."""
+    rng = np.random.default_rng(0)
+    runs = synthetic({"dcob": [rng.uniform(-41, -40.5, 30) for _ in range(4)],
+                      "grid3": [rng.uniform(-42.5, -42, 30) for _ in range(4)]})
+    claim = [rp.Claim("C2", ("panel",), "dcob", "grid3")]
+    runs.episodes["end_reason"] = rp.FLOOR_END
+    at_floor = rp.claims_table({"panel": runs}, claim, n_boot=500)
+    assert at_floor["verdict"].tolist() == [rp.AT_FLOOR] and at_floor["diff"].iloc[0] > 1  # the numbers stay
+    runs.episodes.loc[runs.episodes.index[-1], "end_reason"] = "time-limit"  # one run's last episode lived
+    assert rp.claims_table({"panel": runs}, claim, n_boot=500)["verdict"].tolist() == [rp.HOLDS]
+    assert rp.overall([rp.AT_FLOOR, rp.UNTESTED]) == rp.AT_FLOOR
+    assert rp.overall([rp.AT_FLOOR, rp.HOLDS]) == rp.HOLDS
+
+
 @pytest.fixture(scope="module")
 def panel_dir(toy_logs, tmp_path_factory) -> Path:
     """Two panels of Fig. 8 made of real (toy-maze) logs; the others missing."""
