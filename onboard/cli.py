@@ -34,7 +34,8 @@ def _run(args: argparse.Namespace) -> int:
                    episodes=args.episodes, max_episode_seconds=args.max_episode_seconds, seed=args.seed,
                    log_dir=args.log_dir and str(args.log_dir), auto_start=args.auto_start, clock=args.clock,
                    max_temperature=args.max_temperature, max_overloads_in_row=args.max_overloads,
-                   state_source=args.state, wall_distance=args.wall_distance, agent=args.agent)
+                   state_source=args.state, wall_distance=args.wall_distance, agent=args.agent,
+                   rt_priority=args.rt_priority)
     given = {key: value for key, value in options.items() if value is not None}  # the rest: RunConfig's defaults
     if args.agent and args.method is None:
         given["method"] = None  # the agent's
@@ -241,6 +242,10 @@ def build_parser() -> argparse.ArgumentParser:
                           "before their first action is done stop the run (default: 3)")
     run.add_argument("--state", choices=("measured", "commanded"),
                      help="state x from the measured joint angles (default) or from the last commanded ones")
+    run.add_argument("--rt-priority", type=int,
+                     help="a paced run (a robot, or --clock realtime) asks for real-time scheduling (SCHED_FIFO at "
+                          "this priority, 1-99) once armed, so that other programs cannot delay its ticks; without "
+                          "permission it says so and runs at normal priority; 0: do not ask (default: 20)")
     run.set_defaults(func=_run)
 
     evaluation = sub.add_parser(

@@ -43,6 +43,8 @@ def _bioloid_option_problem(args: argparse.Namespace) -> str | None:
         return f"--wall-distance {args.wall_distance}: give 0–10 m between the IR sensor and the wall"
     if args.seed < 0:
         return f"--seed {args.seed}: seeds are integers from 0"
+    if not 0 <= args.rt_priority <= 99:
+        return f"--rt-priority {args.rt_priority}: give 1–99 (SCHED_FIFO), or 0 for the normal scheduling policy"
     if args.link_dir is not None and not os.path.isdir(args.link_dir):
         return f"--link-dir {args.link_dir}: no such directory; create it, or leave --link-dir out"
     return None
@@ -62,7 +64,7 @@ def _bioloid(args: argparse.Namespace) -> int:
         return 2
     try:
         return serve(args.robot, args.clock, args.control_period, args.wall_distance, faults, args.seed,
-                     args.link_dir, controller=args.controller, gui=args.gui)
+                     args.link_dir, controller=args.controller, gui=args.gui, rt_priority=args.rt_priority)
     except OSError as exc:  # no pseudo-terminal, an unwritable link directory
         print(f"sim bioloid: the virtual robot could not start: {exc}", file=sys.stderr)
         return 3
@@ -172,6 +174,12 @@ def build_parser() -> argparse.ArgumentParser:
     bioloid.add_argument("--gui", action="store_true",
                          help="show the robot live in the PyBullet GUI (needs a display: $DISPLAY; without one it "
                               "says so and exits 2); closing the window stops it")
+    bioloid.add_argument("--rt-priority", type=int, default=30,
+                         help="with --clock realtime, the bus's serving thread asks for real-time scheduling "
+                              "(SCHED_FIFO at this priority, the physics one below; above onboard run's 20) so that "
+                              "the virtual servos answer on time on a busy machine, as hardware does; without "
+                              "permission it says so on standard error and runs at normal priority; 0: do not ask "
+                              "(default: 30)")
     bioloid.add_argument("--link-dir", help="directory for the stable device link (default: a new temporary one)")
     bioloid.add_argument("--controller", choices=("cm5", "cm5-manage-only"),
                          help="put a virtual CM-5 in front of the bus: it starts in manage mode, enters pass-through "

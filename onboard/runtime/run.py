@@ -39,7 +39,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import TextIO
 
-from onboard import formats, kernels
+from onboard import formats, kernels, realtime
 from onboard.actions import ActionConfig
 from onboard.agent import Agent, AgentConfig, GreedyPolicy
 from onboard.bfset import BFSet, grid_bfset
@@ -88,6 +88,7 @@ class RunConfig:
     max_temperature: int = 65  # °C: a servo this hot pauses learning (the AX-12 shuts down at 70)
     max_overloads_in_row: int = 3  # episodes in a row that an overload ends before their first action: the run stops
     state_source: str = "measured"  # or "commanded": x from the last goal, as the original could
+    rt_priority: int = 20  # SCHED_FIFO priority of a paced loop (onboard.realtime); 0: the normal policy
 
 
 class RunError(RuntimeError):
@@ -153,6 +154,9 @@ class Runner:
             if self.clock.pace:  # lockstep: each sync write is a physics period, there is no cycle to time
                 self._check_cycle()
             kernels.warm_up(announce=self.say)  # compile before the robot is armed
+            if self.clock.pace:  # lockstep keeps no deadline
+                realtime.freeze_heap()
+                self.say(f"control loop: {realtime.request_fifo(self.cfg.rt_priority)}")
             self.robot.torque(True)
             if self.keys.enabled:
                 self.say(legend())
@@ -173,6 +177,8 @@ class Runner:
             raise
         finally:
             self.safe_torque_off()
+            if self.clock.pace:
+                realtime.request_normal()
 
     def _check_cycle(self) -> None:
         """Time the tick's bus work, holding the present pose (torque is still off)."""
@@ -459,6 +465,9 @@ def check_options(cfg: RunConfig) -> None:
     if cfg.max_overloads_in_row < 1:
         raise RunError(f"--max-overloads {cfg.max_overloads_in_row}: give at least 1 (episodes in a row that an "
                        "overload ends before their first action; 3 by default)")
+    if not 0 <= cfg.rt_priority <= realtime.MAX_PRIORITY:
+        raise RunError(f"--rt-priority {cfg.rt_priority}: give 1–{realtime.MAX_PRIORITY} (SCHED_FIFO), or 0 for the "
+                       "normal scheduling policy")
     if not (finite(cfg.pose_seconds) and cfg.pose_seconds > 0):
         raise RunError(f"pose seconds {cfg.pose_seconds}: the move to the initial pose takes more than 0 s")
     if cfg.bf is not None and not Path(cfg.bf).is_file():

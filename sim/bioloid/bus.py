@@ -153,6 +153,7 @@ import tty
 from collections.abc import Callable, Iterable
 from pathlib import Path
 
+from onboard import realtime
 from sim.bioloid.controltable import (AX12_MODEL, ERR_ANGLE, ERR_CHECKSUM, ERR_INSTRUCTION, ERR_RANGE,
                                       ControlTable)
 from sim.bioloid.faults import Faults
@@ -263,7 +264,7 @@ class EmulatedBus:
 
     def __init__(self, tables: dict[int, ControlTable] | list[ControlTable], *, faults: Faults | None = None,
                  on_tick: Callable[[], None] | None = None, link_dir: str | Path | None = None,
-                 wire_time: bool = True) -> None:
+                 wire_time: bool = True, rt_priority: int = 0) -> None:
         tables = list(tables.values()) if isinstance(tables, dict) else list(tables)
         for t in tables:
             if not isinstance(t, ControlTable):
@@ -272,6 +273,8 @@ class EmulatedBus:
         self.faults = faults if faults is not None else Faults()
         self.on_tick = on_tick
         self.wire_time = wire_time
+        self.rt_priority = rt_priority  # SCHED_FIFO for the serving thread (onboard.realtime); 0: normal
+        self.scheduling: realtime.Scheduling | None = None  # what the serving thread got, once it runs
         self._link_dir_arg = Path(link_dir) if link_dir is not None else None
         self._link_dir: Path | None = None
         self._own_dir = False
@@ -385,6 +388,8 @@ class EmulatedBus:
 
     # ----------------------------------------------------------------- serving
     def _serve(self, master: int, wake_r: int) -> None:
+        if self.rt_priority:  # the devices answer like hardware, whatever else the machine runs
+            self.scheduling = realtime.request_fifo(self.rt_priority)
         poller = select.poll()
         poller.register(master, select.POLLIN)
         poller.register(wake_r, select.POLLIN)

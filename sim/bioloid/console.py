@@ -165,7 +165,7 @@ def gui_problem() -> str | None:
 
 
 def serve(robot_name: str, clock: str, control_period: float, wall_distance: float, faults: Faults, seed: int,
-          link_dir: str | None, controller: str | None = None, gui: bool = False) -> int:
+          link_dir: str | None, controller: str | None = None, gui: bool = False, rt_priority: int = 0) -> int:
     if gui and (problem := gui_problem()):
         print(f"sim bioloid: --gui needs a display ({problem}); run without --gui, or render a logged episode "
               "headless with `sim replay LOG --out motion.gif`", file=sys.stderr)
@@ -174,7 +174,9 @@ def serve(robot_name: str, clock: str, control_period: float, wall_distance: flo
     signal.signal(signal.SIGTERM, lambda *_: done.set())
     with VirtualBioloid(robot_name, clock=clock, control_period=control_period, wall_distance=wall_distance,
                         faults=faults, seed=seed, link_dir=link_dir, controller=controller,
-                        on_event=lambda event: _emit(f"event {event}")) as robot:
+                        on_event=lambda event: _emit(f"event {event}"), rt_priority=rt_priority) as robot:
+        if robot.scheduling and not robot.scheduling.fifo:
+            print(f"sim bioloid: the virtual robot runs at {robot.scheduling}", file=sys.stderr, flush=True)
         if sys.stdin.isatty():  # for a person at a terminal; a program that started us announces us itself
             print(f"virtual {robot_name} ({clock} clock) on {robot.port}; Ctrl-C or 'quit' stops it", file=sys.stderr,
                   flush=True)

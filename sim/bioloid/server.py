@@ -5,7 +5,10 @@
         ...
 
 Clocks:
-- ``realtime``: physics advances with the wall clock, as a robot does, in a thread;
+- ``realtime``: physics advances with the wall clock, as a robot does, in a thread; with
+  ``rt_priority`` the bus's serving thread runs in SCHED_FIFO at that priority and the physics
+  just below it (:mod:`onboard.realtime`), so that, like hardware, the robot answers on time
+  however busy the machine is;
 - ``lockstep``: physics advances one control period per tick, a tick being each SYNC_WRITE
   or ACTION on the bus (the 10 Hz loop ends every cycle with one sync write), so learning
   and tests run as fast as the machine allows and are repeatable.
@@ -29,6 +32,7 @@ import time
 from pathlib import Path
 from typing import Callable
 
+from onboard import realtime
 from sim.bioloid.bus import EmulatedBus
 from sim.bioloid.cm5 import VirtualCM5
 from sim.bioloid.faults import Faults
@@ -47,7 +51,7 @@ class VirtualBioloid:
     def __init__(self, robot: str = "king-spider", *, clock: str = "lockstep", control_period: float = 0.1,
                  wall_distance: float = 0.4, faults: Faults | None = None, seed: int = 0,
                  link_dir: str | Path | None = None, controller: str | None = None,
-                 on_event: Callable[[str], None] | None = None) -> None:
+                 on_event: Callable[[str], None] | None = None, rt_priority: int = 0) -> None:
         robot = kit_name(robot)  # a description file stands for the kit it describes
         if clock not in CLOCKS:
             raise ValueError(f"clock: {clock!r}; choose one of {', '.join(CLOCKS)}")
@@ -58,8 +62,12 @@ class VirtualBioloid:
         self.robot, self.clock, self.control_period = robot, clock, control_period
         self.world = BioloidWorld(robot, wall_distance=wall_distance, seed=seed)
         self.faults = faults or Faults()
+        # realtime clock: the bus thread at rt_priority, the physics just below it (onboard.realtime)
+        self.rt_priority = rt_priority if clock == "realtime" else 0
+        self.scheduling: realtime.Scheduling | None = None  # what the physics thread got (the bus thread asks for itself, replugged too)
         self.bus = EmulatedBus(self.world.tables, faults=self.faults,
-                               on_tick=self._tick if clock == "lockstep" else None, link_dir=link_dir)
+                               on_tick=self._tick if clock == "lockstep" else None, link_dir=link_dir,
+                               rt_priority=self.rt_priority)
         self.controller = (VirtualCM5(self.bus, enters_pass_through=controller == "cm5")
                            if controller else None)
         self._stop = threading.Event()
@@ -79,8 +87,11 @@ class VirtualBioloid:
         if self.controller:
             path = self.controller.start()
         if self.clock == "realtime":
+            realtime.freeze_heap()  # a full collection would hold the GIL, and the bus, for tens of ms
             self._thread = threading.Thread(target=self._run_realtime, name="bioloid-physics", daemon=True)
             self._thread.start()
+            if self.rt_priority:
+                self.scheduling = realtime.request_fifo(max(1, self.rt_priority - 1), self._thread.native_id)
         return path
 
     def tick(self, periods: int = 1) -> None:

@@ -73,6 +73,22 @@ def test_realtime_clock_follows_the_wall_clock():
     assert elapsed_sim == pytest.approx(elapsed_wall, abs=0.15)
 
 
+@pytest.mark.skipif(not hasattr(os, "sched_getscheduler"), reason="no POSIX scheduling here")
+def test_realtime_clock_runs_the_bus_and_the_physics_in_fifo_where_permitted():
+    with VirtualBioloid("king-spider", clock="realtime", rt_priority=30) as robot:
+        deadline = time.monotonic() + 5
+        while robot.bus.scheduling is None and time.monotonic() < deadline:
+            time.sleep(0.01)
+        if not robot.scheduling.fifo:
+            pytest.skip(f"this machine: {robot.scheduling}")
+        assert robot.bus.scheduling.fifo
+        for thread, priority in ((robot.bus._thread, 30), (robot._thread, 29)):
+            assert os.sched_getscheduler(thread.native_id) == os.SCHED_FIFO
+            assert os.sched_getparam(thread.native_id).sched_priority == priority
+    with VirtualBioloid("king-spider", clock="lockstep", rt_priority=30) as robot:
+        assert robot.scheduling is None and robot.bus.rt_priority == 0  # lockstep keeps no deadline
+
+
 def test_bad_settings_are_refused():
     with pytest.raises(ValueError, match="robot"):
         VirtualBioloid("hexapod")
@@ -187,7 +203,7 @@ BAD_BIOLOID_OPTIONS = [(["--robot", "nonsense"], "--robot nonsense"), (["--contr
                        (["--control-period", "nan"], "--control-period nan"),
                        (["--wall-distance", "-1"], "--wall-distance -1"), (["--seed", "-2"], "--seed -2"),
                        (["--link-dir", "/no/such/dir"], "--link-dir /no/such/dir"),
-                       (["--faults", "drop=2"], "--faults drop=2")]
+                       (["--faults", "drop=2"], "--faults drop=2"), (["--rt-priority", "100"], "--rt-priority 100")]
 
 
 @pytest.mark.parametrize("argv, named", BAD_BIOLOID_OPTIONS, ids=[" ".join(a) for a, _ in BAD_BIOLOID_OPTIONS])

@@ -490,6 +490,7 @@ def test_scripted_run_through_a_virtual_cm5(tmp_path, processes):
     stderr = _stderr(tmp_path)
     assert "behind a virtual CM-5" in stderr and "manage mode" in stderr
     assert "link cycle (cm5, 57600 baud)" in stderr and "of the 100 ms period free" in stderr
+    assert "control loop: SCHED_FIFO priority 20" in stderr or "control loop: normal priority (" in stderr
     assert "episode 1: return" in stderr
 
 

@@ -133,6 +133,8 @@ BAD_OPTIONS = [
     (["--bf", "no-such.bfset"], "--bf no-such.bfset"),
     (["--robot", "nonsense"], "nonsense"),
     (["--log-dir", "/proc/no-logs-here"], "--log-dir /proc/no-logs-here"),
+    (["--rt-priority", "100"], "--rt-priority 100"),
+    (["--rt-priority", "-1"], "--rt-priority -1"),
 ]
 
 

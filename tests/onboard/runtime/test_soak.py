@@ -7,8 +7,14 @@ until the time is up (then SIGTERM: the episode in progress is lost, the others 
 log). A run that ends on a fault is resumed from its log and counted. The report, from the
 run log's episode records: ticks, tick lateness (p50 of the episodes' medians, the worst
 episode's p99, the maximum, ticks later than 20 ms), bus errors (failed tries, retried ones
-included), stale replies discarded, and run-ending faults. Target: 0 run-ending faults, no
-tick later than 20 ms.
+included), stale replies discarded, run-ending faults, and what the control loop ran at.
+Target: 0 run-ending faults, no tick later than 20 ms.
+
+Both sides ask for real-time scheduling (``onboard run --rt-priority``, ``sim bioloid
+--rt-priority``; see onboard.realtime): where that is refused, the report's ``control_loop``
+says so, and on a busy machine ticks then start late (the README's "Real-time scheduling" has
+both cases).
+``nice -n 19`` below puts the burners at the priority of anything else niced, e.g. a sweep.
 
     nice -n 19 python tests/onboard/runtime/test_soak.py --minutes 20     # the full soak
     pytest tests/onboard/runtime/test_soak.py                             # 1.5 minutes, in the suite
@@ -68,6 +74,7 @@ def soak(minutes: float, *, faults: str = FAULTS, burners: int = 2, episode_s: f
     """Run the soak; returns its report (see the module docstring)."""
     work = Path(work_dir or tempfile.mkdtemp(prefix="dcob-soak-"))
     log_dir = work / "logs"
+    work.mkdir(parents=True, exist_ok=True)
     load_before = os.getloadavg()
     deadline = time.monotonic() + 60.0 * minutes
     exits: list[int] = []
@@ -116,7 +123,16 @@ def _report(logs: list[Path], exits: list[int]) -> dict:
         "fault_records": fault_records,
         "run_ending_faults": sum(code not in (0, 130) for code in exits),  # 130: the soak's own SIGTERM
         "end_reasons": sorted({e["end_reason"] for e in episodes}),
+        "control_loop": _scheduling(logs),
     }
+
+
+def _scheduling(logs: list[Path]) -> str | None:
+    """What the run's control loop ran at, as it said on standard error (onboard.realtime)."""
+    if not logs:
+        return None
+    lines = (logs[0].parent.parent / "run.stderr").read_text().splitlines()
+    return next((line.split(": ", 1)[1] for line in lines if line.startswith("control loop: ")), None)
 
 
 def _median(values: list[float]) -> float | None:
