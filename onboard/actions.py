@@ -88,6 +88,7 @@ class Motion(Protocol):
     """What a runtime executes: ``n_periods`` control periods, each sending ``target``."""
 
     n_periods: int
+    reads_state: bool  # whether target() uses x (a simulator may then skip building x every period)
 
     def target(self, period: int, x: np.ndarray) -> np.ndarray: ...
 
@@ -96,6 +97,7 @@ class DisplacementMotion:
     """Grid and wire-fitting-grid actions: the target moves with the robot (eq. 25, 27)."""
 
     __slots__ = ("delta", "q_select", "n_periods", "dt")
+    reads_state = True  # the target follows the present state x
 
     def __init__(self, delta: np.ndarray, q_select: slice | np.ndarray, n_periods: int, dt: float) -> None:
         self.delta, self.q_select, self.n_periods, self.dt = delta, q_select, n_periods, dt

@@ -74,6 +74,7 @@ class BFTransMotion:
     """
 
     __slots__ = ("q0", "q_trg", "delta", "t_f", "t_n", "dt", "n_periods")
+    reads_state = False  # open loop: the target does not depend on the state x
 
     def __init__(self, g: float, q0: np.ndarray, q_trg: np.ndarray, d_n_x: float, f_abbrv: float, dt: float) -> None:
         self.q0 = np.array(q0, dtype=np.float64)  # a copy: q0 may be a view of the caller's state

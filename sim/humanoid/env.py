@@ -41,6 +41,7 @@ class HoldTarget:
     motion for the allocators, a Gymnasium action)."""
 
     __slots__ = ("q", "n_periods")
+    reads_state = False  # the target does not depend on x
 
     def __init__(self, q: np.ndarray, n_periods: int = 1) -> None:
         self.q, self.n_periods = q, n_periods
@@ -132,6 +133,7 @@ class HumanoidEnv:
         lump = 0.0
         end = None
         x = self._x
+        reads_state = getattr(motion, "reads_state", True)  # BFTrans and held targets do not: x at the end only
         n = 0
         while n < motion.n_periods and end is None:
             q_target = np.minimum(np.maximum(dof.joints(motion.target(n, x)), _LOWER), _UPPER)
@@ -146,11 +148,14 @@ class HumanoidEnv:
                     lump += self._charge_falls(charged)
             n += 1
             self.periods += 1
-            x = self._state()
+            if reads_state:
+                x = self._state()
             if self.periods >= self.max_periods:
                 end = "time"
             elif self.episode_return + sum(terms) - lump < task.min_return:
                 end = "return"
+        if not reads_state:
+            x = self._state()
         self._x = x
         reward = sum(terms) - lump
         self.episode_return += reward

@@ -323,6 +323,35 @@ def test_skipping_the_contact_queries_of_an_upright_robot_changes_nothing(monkey
     assert 0 < asked < asked_all, (asked, asked_all)  # some steps were upright, some not
 
 
+class _StateReading:
+    """A BFTrans motion that claims to read x, so the env builds x every period."""
+
+    reads_state = True
+
+    def __init__(self, motion: BFTransMotion) -> None:
+        self.motion, self.n_periods = motion, motion.n_periods
+
+    def target(self, period: int, x: np.ndarray) -> np.ndarray:
+        return self.motion.target(period, x)
+
+
+def test_an_open_loop_motion_ends_in_the_same_state_without_x_every_period():
+    """BFTrans motions do not read x (reads_state False), so the env builds x once per action."""
+    assert not BFTransMotion.reads_state and DisplacementMotion.reads_state
+    script = random_script("5dof-grid", 2, actions=12)
+    outcomes = []
+    for wrap in (lambda m: m, _StateReading):
+        with HumanoidEnv("5dof-grid", "crawl") as env:
+            x, seen = env.reset(), []
+            for g, q_trg in script:
+                reward, x, done, info = env.run(wrap(bftrans(x, 5, g, q_trg)))
+                seen.append((reward, x.tobytes(), info.end))
+                if done:
+                    break
+        outcomes.append(seen)
+    assert outcomes[0] == outcomes[1]
+
+
 @pytest.mark.slow
 def test_random_rollout_returns_do_not_depend_on_the_step():
     diffs = []
