@@ -25,6 +25,8 @@ from onboard.robot import ax
 from onboard.robot.description import RobotDescription
 from onboard.robot.protocol import TICK_RETRY, CommError, DynamixelBus, PortError, Retry, ServoError
 
+HEALTH_RETRY = Retry(attempts=1)  # a temperature poll: at most one packet timeout, within the half period it may use
+
 
 class MissingDevices(RuntimeError):
     """Servos or the sensor of the description do not answer."""
@@ -71,9 +73,9 @@ class Robot:
         """Late or foreign status packets the bus discarded."""
         return self.bus.stale_replies
 
-    def _read(self, dxl_id: int, field, *, alarms_ok: bool = False) -> int:
+    def _read(self, dxl_id: int, field, *, alarms_ok: bool = False, retry: Retry | None = None) -> int:
         try:
-            return self.bus.read(dxl_id, field, retry=self.tick_retry)
+            return self.bus.read(dxl_id, field, retry=retry or self.tick_retry)
         except ServoError as exc:  # the reply carries the value, and an alarm bit
             if alarms_ok and exc.value is not None:
                 return exc.value
@@ -123,7 +125,9 @@ class Robot:
         self.bus.sync_write(ax.TORQUE_LIMIT, max_torques)
 
     def read_temperature(self, dxl_id: int) -> int:
-        return self._read(dxl_id, ax.PRESENT_TEMPERATURE)
+        """One try (HEALTH_RETRY): the health poll runs in the rest of a tick's period, and a
+        retry after a lost reply could run into the next tick; the servo's turn comes again."""
+        return self._read(dxl_id, ax.PRESENT_TEMPERATURE, retry=HEALTH_RETRY)
 
     def read_ir(self) -> int:
         return self._read(self.description.ir_sensor_id, ax.IR_CENTER)

@@ -51,19 +51,38 @@ class DeadlineClock:
         self._origin, self._tick = None, 0
 
 
+LATE_S = 0.020  # a tick that starts later than this is "late" (the soak's limit)
+LATE_TICKS_KEPT = 10  # late ticks described per episode
+
+
 @dataclass
 class TickTimes:
-    """Per-tick timing of one episode: start lateness, agent compute time, bus time (s)."""
+    """Per-tick timing of one episode: start lateness, agent compute time, bus time (s); and
+    for the first late ticks, what the tick before them did (its work's length, its failed
+    tries, whether it was lost), which tells a slow bus from a thread that woke up late."""
 
     lateness: list[float] = field(default_factory=list)
     compute: list[float] = field(default_factory=list)
     bus: list[float] = field(default_factory=list)
     period: float = 0.1
+    late_ticks: list[dict] = field(default_factory=list)
+    _previous: tuple[float, int, bool] | None = None  # the last tick's (work s, failed tries, lost)
 
     def add(self, lateness: float, compute: float, bus: float) -> None:
         self.lateness.append(lateness)
         self.compute.append(compute)
         self.bus.append(bus)
+
+    def started(self, tick: int, lateness: float) -> None:
+        """Tick ``tick`` (counting lost ones) started ``lateness`` s after its deadline."""
+        if lateness > LATE_S and len(self.late_ticks) < LATE_TICKS_KEPT:
+            work, errors, lost = self._previous or (math.nan, 0, False)
+            self.late_ticks.append({"tick": tick, "late_ms": 1e3 * lateness, "previous_work_ms": 1e3 * work,
+                                    "previous_errors": errors, "previous_lost": lost})
+
+    def ended(self, work: float, errors: int, lost: bool) -> None:
+        """The tick's bus and agent work took ``work`` s, with ``errors`` failed tries."""
+        self._previous = (work, errors, lost)
 
     def summary(self) -> dict[str, float | int]:
         if not self.lateness:
@@ -75,10 +94,11 @@ class TickTimes:
             "lateness_p50_ms": 1e3 * float(np.percentile(self.lateness, 50)),
             "lateness_p99_ms": 1e3 * float(np.percentile(self.lateness, 99)),
             "lateness_max_ms": 1e3 * float(np.max(self.lateness)),
-            "late_over_20ms": int(np.sum(np.asarray(self.lateness) > 0.020)),
+            "late_over_20ms": int(np.sum(np.asarray(self.lateness) > LATE_S)),
             "compute_p50_ms": 1e3 * float(np.percentile(self.compute, 50)),
             "compute_p99_ms": 1e3 * float(np.percentile(self.compute, 99)),
             "bus_p50_ms": 1e3 * float(np.percentile(self.bus, 50)),
             "bus_p99_ms": 1e3 * float(np.percentile(self.bus, 99)),
             "free_fraction_p50": float(1 - np.percentile(total, 50) / self.period) if self.period else math.nan,
+            "late_ticks": self.late_ticks,
         }

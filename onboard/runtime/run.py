@@ -258,15 +258,20 @@ class Runner:
         stale_before = robot.stale_replies
         action_reward = ret = 0.0
         end = fault = ""
+        tick = -1
         while not end:
             late = self.clock.wait()
+            tick += 1
+            times.started(tick, late)
             bus_start = time.perf_counter()
+            tick_errors = robot.comm_errors
             try:
                 measured, ir = robot.read_state(), robot.read_ir()
                 failures = 0
             except CommError as exc:  # the watchdog: a lost tick is tolerated, a dead bus is not
                 failures += 1
                 bus_errors = robot.comm_errors - errors_before
+                times.ended(time.perf_counter() - bus_start, robot.comm_errors - tick_errors, lost=True)
                 if failures >= cfg.watchdog_ticks:
                     end, fault = "fault", f"{failures} failed ticks in a row: {exc}"
                 continue
@@ -304,6 +309,7 @@ class Runner:
                 pass  # counted by the robot; the next tick sends the goals again
             action_goals.append(sent)
             times.add(late, compute, bus_time + time.perf_counter() - write_start)
+            times.ended(time.perf_counter() - bus_start, robot.comm_errors - tick_errors, lost=False)
             if not end:
                 end, fault = self._poll_health()
             bus_errors = robot.comm_errors - errors_before

@@ -132,6 +132,25 @@ def test_tick_summary_counts_overruns():
     assert summary["bus_p50_ms"] == pytest.approx(10.0)
 
 
+def test_a_late_tick_is_described_by_the_tick_before_it():
+    times = loop.TickTimes(period=0.1)
+    times.started(0, 0.0)
+    times.ended(0.150, errors=4, lost=False)  # a slow tick: its retries ran past the period
+    times.started(1, 0.050)
+    times.ended(0.010, errors=0, lost=True)
+    times.started(2, 0.001)  # on time: not described
+    times.ended(0.010, errors=0, lost=False)
+    times.started(3, 0.025)  # late after a short tick: the thread woke up late
+    assert times.late_ticks == [
+        {"tick": 1, "late_ms": pytest.approx(50.0), "previous_work_ms": pytest.approx(150.0), "previous_errors": 4,
+         "previous_lost": False},
+        {"tick": 3, "late_ms": pytest.approx(25.0), "previous_work_ms": pytest.approx(10.0), "previous_errors": 0,
+         "previous_lost": False}]
+    for tick in range(4, 30):
+        times.started(tick, 0.5)
+    assert len(times.late_ticks) == loop.LATE_TICKS_KEPT
+
+
 def test_keys_in_a_pseudo_terminal():
     master, slave = pty.openpty()
     stream, out = os.fdopen(slave, "r"), io.StringIO()

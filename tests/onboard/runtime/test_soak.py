@@ -124,6 +124,7 @@ def _report(logs: list[Path], exits: list[int]) -> dict:
         "run_ending_faults": sum(code not in (0, 130) for code in exits),  # 130: the soak's own SIGTERM
         "end_reasons": sorted({e["end_reason"] for e in episodes}),
         "control_loop": _scheduling(logs),
+        "late_ticks": [dict(tick, episode=e["index"]) for e in episodes for tick in e["timing"].get("late_ticks", [])],
     }
 
 
