@@ -12,7 +12,8 @@
 process, then the same two seeds in two processes at once, and projects the core-hours of the
 reproduction protocol (``sim.humanoid.protocol``: Fig. 8 and the turning task, 5 runs × 1 000
 episodes) and the paper's (15 runs) from the measured speed. Each process also times its physics
-alone on the same world (``physics_only_rtf``): the learning's share of the time is their ratio.
+alone on the same world (``physics_only_rtf``), in slices between its learning episodes so that
+both see the same machine: the learning's share of the time is their ratio.
 """
 from __future__ import annotations
 
