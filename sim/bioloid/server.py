@@ -64,7 +64,7 @@ class VirtualBioloid:
         self.faults = faults or Faults()
         # realtime clock: the bus thread at rt_priority, the physics just below it (onboard.realtime)
         self.rt_priority = rt_priority if clock == "realtime" else 0
-        self.scheduling: realtime.Scheduling | None = None  # what the physics thread got (the bus thread asks for itself, replugged too)
+        self.scheduling: realtime.Scheduling | None = None  # the physics thread's (the bus thread asks on each plug)
         self.bus = EmulatedBus(self.world.tables, faults=self.faults,
                                on_tick=self._tick if clock == "lockstep" else None, link_dir=link_dir,
                                rt_priority=self.rt_priority)
