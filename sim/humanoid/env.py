@@ -127,7 +127,7 @@ class HumanoidEnv:
     def run(self, motion: Motion) -> tuple[float, np.ndarray, bool, ActionInfo]:
         """Execute one action; returns (R, x', done, info)."""
         world, task, dof, dt = self.world, self.task, self.dof, self.world.physics.dt
-        step, base, from_joints, rate = world.step, world.base, dof.from_joints, task.rate  # the per-step calls
+        step, base, dofs, rate = world.step, world.base, dof.dofs, task.rate  # the per-step calls
         terms = [0.0] * len(TERMS)
         charged = [False] * len(task.falls)
         lump = 0.0
@@ -141,7 +141,7 @@ class HumanoidEnv:
                 step(q_target)
                 _, (qx, qy, qz, qw), lin, ang = base()
                 ez = (2 * (qx * qz + qw * qy), 2 * (qy * qz - qw * qx))  # the body's z axis: the rotation's 3rd column
-                u = from_joints @ world.tau  # ũ of eq. 11
+                u = dofs(world.tau)  # ũ of eq. 11
                 rates = rate(lin, ang, ez, math.sqrt(u.dot(u)))
                 terms = [a + r * dt for a, r in zip(terms, rates)]
                 if self._fall_links:
