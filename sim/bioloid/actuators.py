@@ -487,11 +487,17 @@ AMBIENT_LIGHT = 200.0
 LIGHT_DIMMING = 0.6
 
 
-def ir_value(distance_m: float, gain: float = 1.0) -> float:
-    """Noise-free IR reading (0..255) of a surface of ``gain`` at ``distance_m``."""
+def ir_signal(distance_m: float, gain: float = 1.0) -> float:
+    """The reflected IR of a surface of ``gain`` at ``distance_m`` in reading units, before the
+    sensor's converter saturates it at 255 (closer than 5 cm it is above 255)."""
     if not distance_m < math.inf or gain <= 0:
         return 0.0
-    return min(255.0, max(0.0, gain * (IR_A_M / max(distance_m, 1e-6) - IR_B)))
+    return max(0.0, gain * (IR_A_M / max(distance_m, 1e-6) - IR_B))
+
+
+def ir_value(distance_m: float, gain: float = 1.0) -> float:
+    """Noise-free IR reading (0..255) of a surface of ``gain`` at ``distance_m``."""
+    return min(255.0, ir_signal(distance_m, gain))
 
 
 def ir_distance(raw: float, gain: float = 1.0) -> float:
@@ -540,10 +546,12 @@ class AXS1Sensor:
                 d, clean = math.inf, 0.0
             else:
                 d = IR_RAY_START + h[2] * (IR_RAY_LENGTH - IR_RAY_START)
-                clean = ir_value(d, self.gains.get(h[0], self.default_gain))
+                clean = ir_signal(d, self.gains.get(h[0], self.default_gain))
             dist.append(d)
+            # the noise comes before the converter: a sensor closer than 5 cm reads 255, steadily
             ir.append(min(255, max(0, round(clean + noise[k]))))
-            light.append(min(255, max(0, round(AMBIENT_LIGHT * (1.0 - LIGHT_DIMMING * clean / 255.0) + noise[3 + k]))))
+            dimming = LIGHT_DIMMING * min(clean, 255.0) / 255.0
+            light.append(min(255, max(0, round(AMBIENT_LIGHT * (1.0 - dimming) + noise[3 + k]))))
         t = self.table
         with t.lock:
             obstacle = t.value("obstacle_detected_compare")

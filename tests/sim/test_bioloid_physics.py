@@ -433,6 +433,26 @@ def test_ir_reading_at_the_start_and_with_wall_gain():
     assert readings[2.0] == pytest.approx(2 * readings[1.0], rel=0.25)
 
 
+def test_ir_saturates_steadily_closer_than_5_cm():
+    """The noise is before the converter: a saturated AX-S1 reads 255 every time, not 253-255
+    (ir-calibrate refuses a distance by its readings at 255)."""
+    with BioloidWorld("king-spider", seed=5) as world:
+        hold_pose(world)
+        world.step(0.3)
+        world.set_wall_distance(0.03)
+        values = []
+        for _ in range(100):
+            world.step(0.01)
+            values.append(world.tables[100].value("ir_center"))
+        assert set(values) == {255}
+        world.set_wall_distance(0.052)  # just beyond: ir_value 245, within noise of 255 at times
+        values = []
+        for _ in range(100):
+            world.step(0.01)
+            values.append(world.tables[100].value("ir_center"))
+        assert 240 < np.mean(values) < 252 and max(values) < 255
+
+
 # ------------------------------------------------------------------------------------------
 # walking to the wall, standing and falling
 # ------------------------------------------------------------------------------------------
