@@ -35,7 +35,7 @@ def _run(args: argparse.Namespace) -> int:
                    log_dir=args.log_dir and str(args.log_dir), auto_start=args.auto_start, clock=args.clock,
                    max_temperature=args.max_temperature, max_overloads_in_row=args.max_overloads,
                    state_source=args.state, wall_distance=args.wall_distance, agent=args.agent,
-                   rt_priority=args.rt_priority)
+                   rt_priority=args.rt_priority, watchdog_s=args.watchdog_seconds)
     given = {key: value for key, value in options.items() if value is not None}  # the rest: RunConfig's defaults
     if args.agent and args.method is None:
         given["method"] = None  # the agent's
@@ -240,6 +240,10 @@ def build_parser() -> argparse.ArgumentParser:
                      help="a servo overload (a jammed leg: the servo switches its torque off) ends the episode and its "
                           "torque limit is restored before the next one; this many episodes in a row that overload "
                           "before their first action is done stop the run (default: 3)")
+    run.add_argument("--watchdog-seconds", type=float,
+                     help="a tick whose reads fail is skipped (its goals go out with the next tick); ticks failing in "
+                          "a row for this long (s of the run's 10 Hz clock) end the episode as a fault and stop the "
+                          "run, with a checkpoint to resume from (default: 1.0)")
     run.add_argument("--state", choices=("measured", "commanded"),
                      help="state x from the measured joint angles (default) or from the last commanded ones")
     run.add_argument("--rt-priority", type=int,

@@ -50,7 +50,7 @@ import os
 import select
 import termios
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Mapping, Sequence
 
@@ -113,12 +113,19 @@ class Retry:
             return False
         return attempt < self.attempts or elapsed < self.patience_s
 
+    def within(self, deadline: float | None) -> "Retry":
+        """These retries with their budget cut to what is left until ``deadline`` (a
+        ``time.monotonic()`` instant; None: as they are): the reads of one tick share one budget."""
+        if deadline is None:
+            return self
+        left = max(0.0, deadline - time.monotonic())
+        return replace(self, budget_s=left if self.budget_s is None else min(self.budget_s, left))
+
 
 # set-up and tools: 0.2¹⁰ ≈ 1e-7 with 20 % of the replies lost, and a second of patience
 SETUP_RETRY = Retry(attempts=10, patience_s=1.0)
-TICK_RETRY = Retry(attempts=3, budget_s=0.05)  # a tick's read on a serial port: half the 10 Hz period at most
+TICK_RETRY = Retry(attempts=3, budget_s=0.05)  # a tick's reads: half the 10 Hz period at most, all of them
 SWEEP_RETRY = Retry(attempts=1)  # a scan's sweep of IDs: later passes try the silent ones again
-PTY_TICK_PATIENCE_S = 1.0  # a tick's read on a pty (an emulator): how long it waits for a busy machine
 
 
 def adapter_latency(port: str, sysfs: Path = SYSFS_USB_SERIAL) -> tuple[float, str]:
@@ -164,14 +171,13 @@ class TimeoutPolicy:
         return wire + self.return_delay_s + 2 * self.adapter_latency_s + self.relay_s + self.margin_s
 
     def tick_retry(self, period: float) -> Retry:
-        """The retries of a control tick's read: within half the period on a serial port; on a
-        pty, whose emulator a busy machine may leave unscheduled for longer than a period, for
-        at least ``PTY_TICK_PATIENCE_S`` (a late tick then, not a lost one: only an emulator
-        silent for three such waits ends the run); in lockstep only the tries count."""
+        """The retries of a control tick's reads: within half the period, on a serial port and
+        on a pty alike, so that a tick whose replies are lost ends early, as a lost tick, and
+        the next starts on time (an emulator a busy machine leaves unscheduled for a while
+        costs lost ticks, which the run's watchdog tolerates for ``RunConfig.watchdog_s``);
+        in lockstep nothing is real time and only the tries count."""
         if self.device == "lockstep":
             return Retry(TICK_RETRY.attempts)
-        if self.device == "pty":
-            return Retry(TICK_RETRY.attempts, patience_s=PTY_TICK_PATIENCE_S)
         return Retry(TICK_RETRY.attempts, 0.5 * period)
 
     def describe(self) -> str:

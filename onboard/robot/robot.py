@@ -7,9 +7,11 @@ then reads every servo's torque_enable back and writes the ones still on again, 
 bounded time for a vanished port (a re-plugged cable) to come back.
 
 A tick's read whose reply is lost, late or corrupt is tried again by the bus layer as
-``tick_retry`` allows (``protocol.TICK_RETRY``: 3 tries within half the 10 Hz period: a
-corrupt reply costs a fraction of a millisecond, a silent servo a whole packet timeout, which
-must not eat the control period; in lockstep nothing is real time and only the tries count).
+``tick_retry`` allows (``protocol.TICK_RETRY``: 3 tries, and no new one once half the 10 Hz
+period has passed since the tick's first read (:meth:`Robot.read_tick`): a corrupt reply
+costs a fraction of a millisecond, a silent servo a whole packet timeout, and the retries of
+a tick's many reads must not eat its period; in lockstep nothing is real time and only the
+tries count).
 Set-up reads use the bus's own, more patient retries. Every failed try, retried or not, is
 counted in ``comm_errors``; late or foreign replies discarded in ``stale_replies``.
 """
@@ -73,9 +75,10 @@ class Robot:
         """Late or foreign status packets the bus discarded."""
         return self.bus.stale_replies
 
-    def _read(self, dxl_id: int, field, *, alarms_ok: bool = False, retry: Retry | None = None) -> int:
+    def _read(self, dxl_id: int, field, *, alarms_ok: bool = False, retry: Retry | None = None,
+              deadline: float | None = None) -> int:
         try:
-            return self.bus.read(dxl_id, field, retry=retry or self.tick_retry)
+            return self.bus.read(dxl_id, field, retry=retry or self.tick_retry.within(deadline))
         except ServoError as exc:  # the reply carries the value, and an alarm bit
             if alarms_ok and exc.value is not None:
                 return exc.value
@@ -106,14 +109,24 @@ class Robot:
         self.bus.adopt_return_delay(2.0 * max(self._setup_read(i, ax.RETURN_DELAY) for i in found))
         return found
 
-    def read_sensed(self, *, alarms_ok: bool = False) -> np.ndarray:
-        """Angles (rad) of the sensed servos, in ``sensed_ids`` order (one 2-byte read each).
-        A servo reporting an alarm raises ServoError, unless ``alarms_ok``."""
-        return ax.raw_to_rad([self._read(i, ax.PRESENT_POSITION, alarms_ok=alarms_ok) for i in self._sensed])
+    def read_sensed(self, *, alarms_ok: bool = False, deadline: float | None = None) -> np.ndarray:
+        """Angles (rad) of the sensed servos, in ``sensed_ids`` order (one 2-byte read each; no
+        retry after ``deadline``, a ``time.monotonic()`` instant). A servo reporting an alarm
+        raises ServoError, unless ``alarms_ok``."""
+        return ax.raw_to_rad([self._read(i, ax.PRESENT_POSITION, alarms_ok=alarms_ok, deadline=deadline)
+                              for i in self._sensed])
 
-    def read_state(self, *, alarms_ok: bool = False) -> np.ndarray:
+    def read_state(self, *, alarms_ok: bool = False, deadline: float | None = None) -> np.ndarray:
         """The state x: the DoF values seen by the sensed servos."""
-        return self.description.observe(self.read_sensed(alarms_ok=alarms_ok))
+        return self.description.observe(self.read_sensed(alarms_ok=alarms_ok, deadline=deadline))
+
+    def read_tick(self) -> tuple[np.ndarray, int]:
+        """A control tick's reads, the state x and the IR reading, retried within one budget
+        (``tick_retry.budget_s`` from the first read): each read is tried at least once, none
+        again once the budget is spent. CommError: the tick is lost."""
+        budget = self.tick_retry.budget_s
+        deadline = None if budget is None else time.monotonic() + budget
+        return self.read_state(deadline=deadline), self.read_ir(deadline=deadline)
 
     def read_max_torques(self) -> dict[int, int]:
         """Every servo's max torque (EEPROM, address 14): the torque limit it powers up with."""
@@ -129,8 +142,8 @@ class Robot:
         retry after a lost reply could run into the next tick; the servo's turn comes again."""
         return self._read(dxl_id, ax.PRESENT_TEMPERATURE, retry=HEALTH_RETRY)
 
-    def read_ir(self) -> int:
-        return self._read(self.description.ir_sensor_id, ax.IR_CENTER)
+    def read_ir(self, *, deadline: float | None = None) -> int:
+        return self._read(self.description.ir_sensor_id, ax.IR_CENTER, deadline=deadline)
 
     def command(self, dof: np.ndarray) -> np.ndarray:
         """Send DoF targets as goal positions, clamped to every servo's limits; returns the raw goals."""
@@ -148,8 +161,7 @@ class Robot:
         reads, writes = np.empty(cycles), np.empty(cycles)
         for k in range(cycles):
             start = time.perf_counter()
-            self.read_state()
-            self.read_ir()
+            self.read_tick()
             middle = time.perf_counter()
             self.command(dof)
             reads[k], writes[k] = middle - start, time.perf_counter() - middle

@@ -41,6 +41,11 @@ class DeadlineClock:
             self.skipped += missed
         return late - missed * self.period
 
+    @property
+    def ticks(self) -> int:
+        """Periods since the first tick, skipped ones included (the run's clock, in ticks)."""
+        return self._tick
+
     def time_left(self) -> float:
         """Seconds until the next tick is due (a whole period before the first tick)."""
         if self._origin is None:

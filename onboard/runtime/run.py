@@ -84,7 +84,7 @@ class RunConfig:
     wall_distance: float = 0.4  # m, the virtual robot's start in front of the wall
     pose_seconds: float = 2.0
     latency_ms: float | None = None  # the adapter's latency; None: its FTDI latency_timer (sysfs), 0 on a pty
-    watchdog_ticks: int = 3  # consecutive failed ticks before the run stops
+    watchdog_s: float = 1.0  # ticks failing in a row for this long (s of the 10 Hz clock) stop the run
     max_temperature: int = 65  # °C: a servo this hot pauses learning (the AX-12 shuts down at 70)
     max_overloads_in_row: int = 3  # episodes in a row that an overload ends before their first action: the run stops
     state_source: str = "measured"  # or "commanded": x from the last goal, as the original could
@@ -253,7 +253,7 @@ class Runner:
         commanded = x
         t = action_start = 0.0
         action_x, action_ir, action_goals = x, [], []
-        period = actions = failures = bus_errors = 0
+        period = actions = failures = failing_from = bus_errors = 0
         errors_before = robot.comm_errors  # every failed transaction, the retried ones too
         stale_before = robot.stale_replies
         action_reward = ret = 0.0
@@ -266,14 +266,16 @@ class Runner:
             bus_start = time.perf_counter()
             tick_errors = robot.comm_errors
             try:
-                measured, ir = robot.read_state(), robot.read_ir()
+                measured, ir = robot.read_tick()
                 failures = 0
             except CommError as exc:  # the watchdog: a lost tick is tolerated, a dead bus is not
                 failures += 1
+                failing_from = self.clock.ticks if failures == 1 else failing_from
                 bus_errors = robot.comm_errors - errors_before
                 times.ended(time.perf_counter() - bus_start, robot.comm_errors - tick_errors, lost=True)
-                if failures >= cfg.watchdog_ticks:
-                    end, fault = "fault", f"{failures} failed ticks in a row: {exc}"
+                failing_s = (self.clock.ticks - failing_from + 1) * self.dt  # skipped periods count too
+                if round(failing_s, 9) >= cfg.watchdog_s:
+                    end, fault = "fault", f"{failures} failed ticks in a row ({failing_s:.1f} s): {exc}"
                 continue
             except (PortError, ServoError) as exc:
                 end, fault = self._failure(exc), str(exc)
@@ -468,6 +470,9 @@ def check_options(cfg: RunConfig) -> None:
     if not MIN_TEMPERATURE <= cfg.max_temperature <= MAX_TEMPERATURE:
         raise RunError(f"--max-temperature {cfg.max_temperature}: give {MIN_TEMPERATURE}–{MAX_TEMPERATURE} °C (the "
                        "AX-12 shuts itself down at 70 °C; 65 leaves room to cool)")
+    if not (finite(cfg.watchdog_s) and cfg.watchdog_s > 0):
+        raise RunError(f"--watchdog-seconds {cfg.watchdog_s}: give the seconds of failed ticks in a row that stop "
+                       "the run, more than 0 (1.0 by default)")
     if cfg.max_overloads_in_row < 1:
         raise RunError(f"--max-overloads {cfg.max_overloads_in_row}: give at least 1 (episodes in a row that an "
                        "overload ends before their first action; 3 by default)")

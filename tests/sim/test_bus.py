@@ -506,25 +506,27 @@ def test_fault_silent_ids(rig):
     assert rig.ph.ping(rig.port, 3)[1] == COMM_SUCCESS
 
 
-def _median_ping(rig, dxl_id, n=15):
+def _fastest_ping(rig, dxl_id, n=15):
+    """The shortest of ``n`` pings (s): a load on the machine only makes pings slower, and the
+    emulator never answers before the status's due time, so the fastest is its lower bound."""
     times = []
     for _ in range(n):
         t0 = time.perf_counter()
         assert rig.raw(dxl_id, 1)[1] == COMM_SUCCESS
         times.append(time.perf_counter() - t0)
-    return statistics.median(times)
+    return min(times)
 
 
 def test_fault_extra_latency_and_return_delay(rig, monkeypatch):
     monkeypatch.setattr(sdk_port, "LATENCY_TIMER", 16)  # ≥ 34 ms of patience for 10 ms of latency
     rig.table(1).set_value("return_delay_time", 0)
-    fast = _median_ping(rig, 1)
+    fast = _fastest_ping(rig, 1)
     rig.table(1).set_value("return_delay_time", 250)
-    default = _median_ping(rig, 1)
-    assert default - fast >= 0.4e-3  # 500 µs of return delay (less sleep jitter)
+    default = _fastest_ping(rig, 1)
+    assert default >= 500e-6 and default > fast  # 250 × 2 µs of return delay, never less
     rig.faults.extra_latency_s = 0.010
-    slow = _median_ping(rig, 1, n=5)
-    assert slow >= 0.010 and slow > default
+    slow = _fastest_ping(rig, 1, n=5)
+    assert slow >= 0.0105  # and 10 ms of extra latency on top
     rig.faults.extra_latency_s = 0.0
 
 

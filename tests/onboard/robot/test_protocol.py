@@ -147,6 +147,39 @@ def test_lost_and_corrupt_replies_are_retried_within_the_budget(king_spider_bus)
         assert time.monotonic() - start < 60  # bounded: a few packet timeouts (generous: a loaded machine)
 
 
+def test_retry_within_a_deadline_cuts_its_budget():
+    tick = Retry(attempts=3, budget_s=0.05)
+    assert tick.within(None) is tick
+    assert tick.within(time.monotonic() + 60).budget_s == 0.05  # the shorter of the two
+    assert tick.within(time.monotonic() - 1).budget_s == 0.0  # past: one try, no retry
+    assert not tick.within(time.monotonic() - 1).again(1, 0.0) and tick.within(time.monotonic() - 1).attempts == 3
+    assert 0 < Retry(attempts=3).within(time.monotonic() + 0.5).budget_s <= 0.5  # no budget: the time left
+
+
+def test_a_ticks_reads_share_one_budget(king_spider_bus):
+    """Robot.read_tick: every read of the tick is tried at least once, and none is retried once
+    half the period has passed since the first (on a pty as on a serial port)."""
+    emulated, _, _ = king_spider_bus
+    description = load_description("king-spider")
+    with DynamixelBus(emulated.path, latency_ms=5) as bus:
+        tick_retry = bus.timing.tick_retry(0.1)
+        assert (tick_retry.attempts, tick_retry.budget_s) == (3, 0.05)
+        robot = Robot(bus, description, tick_retry=tick_retry)
+        budgets, read = [], bus.read
+
+        def slow_read(dxl_id, field, *, retry=None):
+            budgets.append(retry.budget_s)
+            time.sleep(0.02)  # each read takes at least 20 ms: the 50 ms are spent by the 3rd
+            return read(dxl_id, field, retry=retry)
+
+        bus.read = slow_read
+        x, ir = robot.read_tick()
+        assert x.shape == (description.n_dof,) and 0 <= ir <= 255
+        assert len(budgets) == len(description.sensed_ids) + 1
+        assert budgets[0] <= 0.05 and all(a >= b for a, b in zip(budgets, budgets[1:]))
+        assert budgets[3:] == [0.0] * (len(budgets) - 3)
+
+
 def test_the_timeout_policy_follows_the_link(tmp_path):
     ftdi = tmp_path / "sys" / "ttyUSB7"
     ftdi.mkdir(parents=True)

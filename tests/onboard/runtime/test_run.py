@@ -247,12 +247,12 @@ class RecordingRobot(Robot):
                 pass
         self._note(on, True)
 
-    def read_state(self, *, alarms_ok: bool = False):
+    def read_state(self, *, alarms_ok: bool = False, deadline: float | None = None):
         self.state_reads += 1
         if self.hook is not None:
             self.hook(self.state_reads)
         try:
-            return super().read_state(alarms_ok=alarms_ok)
+            return super().read_state(alarms_ok=alarms_ok, deadline=deadline)
         except CommError:
             self.failed_state_reads += 1
             raise
@@ -743,17 +743,36 @@ def test_late_replies_during_episodes_are_dropped_and_counted_and_the_run_goes_o
 def test_corrupt_packets_and_a_briefly_silent_servo_are_retried_and_counted(vb, tmp_path):
     vb.faults.corrupt_checksum = 0.05  # from the first ping on
 
-    def silence(n: int) -> None:  # servo 3 (sensed) cut off for two ticks in a row, mid-episode
-        vb.faults.silent_ids = {3} if n in (15, 16) else set()
+    def silence(n: int) -> None:  # servo 3 (sensed) cut off for six ticks in a row (0.6 s), mid-episode
+        vb.faults.silent_ids = {3} if 15 <= n < 21 else set()
 
     path = tmp_path / "noisy.msgpack"
     with Session(vb, path, _cfg(episodes=2, max_episode_seconds=3.0), hook=silence) as s:
         assert s.join() == run.EXIT_OK, s.out.getvalue()
-    assert s.robot.failed_state_reads >= 2  # the silent ticks did fail ...
+    assert s.robot.failed_state_reads >= 6  # the silent ticks did fail ...
     contents, episodes = _check_in_process_log(path)
     assert [(e["end_reason"], e["fault"]) for e in episodes] == [("time-limit", "")] * 2  # ... and were tolerated
     assert episodes[0]["bus_errors"] >= 2 and episodes[1]["bus_errors"] > 0  # counted, corrupt replies too
     assert not _records(contents, "fault")
+
+
+@pytest.mark.parametrize("watchdog_s", [1.0, 0.3])
+def test_a_servo_silent_for_the_watchdog_time_ends_the_run_as_a_fault(vb, tmp_path, watchdog_s):
+    """The watchdog counts seconds of the 10 Hz clock, not ticks: servo 3 falls silent at the
+    15th state read and stays silent; the run stops at the tick that has failed for
+    ``watchdog_s``, with a checkpoint."""
+    def silence(n: int) -> None:
+        vb.faults.silent_ids = {3} if n >= 15 else set()
+
+    path = tmp_path / "dead.msgpack"
+    with Session(vb, path, _cfg(episodes=2, max_episode_seconds=5.0, watchdog_s=watchdog_s), hook=silence) as s:
+        assert s.join() == run.EXIT_FAULT, s.out.getvalue()
+    ticks = round(watchdog_s / 0.1)
+    assert s.robot.failed_state_reads == ticks
+    contents, episodes = _check_in_process_log(path)
+    assert [e["end_reason"] for e in episodes] == ["fault"]
+    assert episodes[0]["fault"].startswith(f"{ticks} failed ticks in a row ({watchdog_s:.1f} s): servo 3: read")
+    assert contents.records[-1]["type"] == "checkpoint"
 
 
 def test_overheating_servo_pauses_learning(vb, tmp_path):

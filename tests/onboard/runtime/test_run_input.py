@@ -135,6 +135,8 @@ BAD_OPTIONS = [
     (["--log-dir", "/proc/no-logs-here"], "--log-dir /proc/no-logs-here"),
     (["--rt-priority", "100"], "--rt-priority 100"),
     (["--rt-priority", "-1"], "--rt-priority -1"),
+    (["--watchdog-seconds", "0"], "--watchdog-seconds 0"),
+    (["--watchdog-seconds", "nan"], "--watchdog-seconds nan"),
 ]
 
 
