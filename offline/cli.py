@@ -182,7 +182,10 @@ def _compact(args: argparse.Namespace) -> int:
         cut = f" (the source is cut off: {r.problem})" if r.problem else ""
         print(f"{r.target}: {r.kept} records kept, dropped {dropped}; {r.source_bytes / 1e6:.2f} MB -> "
               f"{r.target_bytes / 1e6:.3f} MB{cut}")
-    total = sum(r.target_bytes for r in results)
+    shared = sorted({r.shared_bfset for r in results if r.shared_bfset is not None})
+    for path in shared:
+        print(f"{path}: the BF set their headers refer to, written once ({path.stat().st_size / 1e6:.3f} MB)")
+    total = sum(r.target_bytes for r in results) + sum(path.stat().st_size for path in shared)
     print(f"{len(results)} logs compacted into {args.out} ({total / 1e6:.3f} MB in all)")
     return 0
 
@@ -312,7 +315,10 @@ def build_parser() -> argparse.ArgumentParser:
                     "records and dropping action records and checkpoints; a last 'compacted' record names the "
                     "source and its SHA-256. `offline curves`, offline.logs.load_runs and the notebooks read the "
                     "result as they read the source (the action table is empty). A compact log has no checkpoint: "
-                    "it cannot be resumed or evaluated. An existing file in --out is replaced, never an input.")
+                    "it cannot be resumed or evaluated. A BF set of more than 64 kB of arrays (5-DoF-Dyn's, with full "
+                    "covariances) is written once into --out as bfset-<digest>.bfset, which the headers name and "
+                    "the readers load back: keep it beside the logs. An existing file in --out is replaced, never "
+                    "an input.")
     compact.add_argument("logs", nargs="+", type=Path, metavar="LOG_OR_DIR", help="run logs or directories of them")
     compact.add_argument("--out", type=Path, required=True, metavar="DIR",
                          help="output directory (created); must not be an input's own folder")

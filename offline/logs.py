@@ -60,6 +60,7 @@ import msgpack
 import numpy as np
 import pandas as pd
 
+from offline.compact import with_bfset
 from onboard.formats import LOG_FORMAT, FormatError, read_log
 
 __all__ = ["LogWarning", "LogProblem", "Runs", "load_runs", "find_logs", "damaged_log", "expand_column", "write_csv",
@@ -343,7 +344,11 @@ def load_runs(paths_or_dirs: str | os.PathLike | Iterable[str | os.PathLike], *,
                                   "run) or directories that contain them") from exc
             skip(path, reason)
             continue
-        header = contents.header
+        try:  # a compact log keeps a large BF set in a file beside it (offline.compact)
+            header = with_bfset(contents.header, path)
+        except ValueError as exc:  # the curves do not need it
+            warnings.warn(f"{exc}; its header keeps the reference", LogWarning, stacklevel=2)
+            header = contents.header
         if isinstance(header.get("evaluation"), dict) and not evaluations:
             evaluation_rows.append(_evaluation_row(path, header, contents.records))
             continue

@@ -127,3 +127,44 @@ def test_compact_logs_of_the_virtual_king_spider_and_the_humanoid(tmp_path):
     onboard_log = next(r.target for r in results if r.target.name.startswith("king-spider"))
     episodes = [rec for rec in read_log(onboard_log).records if rec["type"] == "episode"]
     assert [e["index"] for e in episodes] == [0, 1] and all("ir_start" in e for e in episodes)
+
+
+def test_a_large_bf_set_is_written_once_beside_the_compact_logs(tmp_path, capsys):
+    """5-DoF-Dyn's BF set (215 units, full 21 × 21 covariances) is 0.8 MB: the compact logs of a
+    condition share one BF-set file, and read as their sources do (headers included)."""
+    pytest.importorskip("pybullet")
+    from offline.compact import SHARED_BFSET_BYTES, with_bfset
+    from onboard.bfset import BFSet
+    from sim.experiment import RunConfig
+    from sim.humanoid.runner import execute
+
+    logs = tmp_path / "logs"
+    runs = [execute(RunConfig("5dof-dyn", "crawl", method, seed=seed, episodes=2, max_episode_seconds=0.5), logs)
+            for method, seed in (("dcob", 0), ("grid3", 1))]
+    sources = sorted(Path(r.path) for r in runs)
+    out = tmp_path / "compact"
+    results = compact_logs(sources, out)
+    shared = sorted(out.glob("*.bfset"))
+    assert len(shared) == 1 and shared[0].stat().st_size > SHARED_BFSET_BYTES
+    bfset = BFSet.load(shared[0])
+    for r in results:
+        header = read_log(r.target).header
+        assert header["bfset"] == {"file": shared[0].name, "digest": bfset.digest} == {
+            "file": shared[0].name, "digest": header["bfset_digest"]}
+        assert r.target_bytes < 20_000 and r.shared_bfset == shared[0]  # the episodes and a header: no BF set
+        assert pack(with_bfset(header, r.target)) == pack(read_log(r.source).header)
+    _same_reading(sources, [r.target for r in results])
+    assert main(["curves", str(out), "--out", str(tmp_path / "curves")]) == 0
+    assert main(["compact", str(logs), "--out", str(out)]) == 0
+    assert f"{shared[0]}: the BF set their headers refer to, written once" in capsys.readouterr().out
+    assert compact_logs(sources, out) and sorted(out.glob("*.bfset")) == shared  # again: the same one file
+
+    shared[0].rename(tmp_path / "elsewhere.bfset")  # the curves do not need it: a warning, not a failure
+    with pytest.warns(UserWarning, match="cannot be read.*keep the .bfset file beside"):
+        assert len(load_runs(out).runs) == 2
+    with pytest.raises(ValueError, match="holds another BF set"):
+        other = BFSet.load(tmp_path / "elsewhere.bfset")
+        other = BFSet(other.centers + 0.1, other.cov_kind, other.cov, other.state_indices, other.names,
+                      other.state_dim, other.box_low, other.box_high)
+        other.save(shared[0])
+        with_bfset(read_log(results[0].target).header, results[0].target)
