@@ -11,7 +11,8 @@ bootstrap interval over runs (:func:`offline.stats.bootstrap_difference`); its v
 
 - **holds** when the interval lies on the claimed side of zero,
 - **holds in direction only** when the difference does but the interval straddles zero,
-- **does not hold** otherwise;
+- **does not hold** otherwise: the difference is on the other side (its interval may still
+  reach zero; the table gives it);
 - **not informative** when every run of the panel ended each of its last episodes at the
   return floor (the task's −40): the returns then differ only by how far the last action
   overshot the floor, which says nothing about the methods (see :func:`at_the_floor`).
@@ -82,8 +83,8 @@ def verdict(diff: float, low: float, high: float, *, at_least: bool = False) -> 
     """The claim "a > b" (``at_least``: "a ≥ b") from the difference a − b and its interval."""
     if not np.isfinite(diff):
         return UNTESTED
-    if at_least:  # a ≥ b holds unless the interval lies below zero; the mean alone says direction
-        return HOLDS if low >= 0 else DIRECTION if high >= 0 else FAILS
+    if at_least:  # a tie is "no worse": zero is on the claimed side
+        return HOLDS if low >= 0 else DIRECTION if diff >= 0 else FAILS
     return HOLDS if low > 0 else DIRECTION if diff > 0 else FAILS
 
 

@@ -46,7 +46,8 @@ def synthetic(curves: dict[str, list[np.ndarray]]) -> Runs:
     (-1.0, -2.0, 0.5, False, rp.FAILS),
     (0.0, 0.0, 0.0, False, rp.FAILS),  # a tie is not "a beats b"
     (0.0, 0.0, 0.0, True, rp.HOLDS),  # ... but it is "a is no worse than b"
-    (-0.2, -1.0, 0.6, True, rp.DIRECTION),
+    (0.2, -1.0, 0.6, True, rp.DIRECTION),
+    (-0.2, -1.0, 0.6, True, rp.FAILS),  # the mean says a is worse: not the claim's direction
     (-2.0, -3.0, -1.0, True, rp.FAILS),
     (np.nan, np.nan, np.nan, False, rp.UNTESTED),
 ])
