@@ -79,11 +79,14 @@ class TickTimes:
         self.bus.append(bus)
 
     def started(self, tick: int, lateness: float) -> None:
-        """Tick ``tick`` (counting lost ones) started ``lateness`` s after its deadline."""
+        """Tick ``tick`` (counting lost ones) started ``lateness`` s after its deadline, now. A
+        late one keeps ``time.monotonic()`` too: the machine's clock, which tells another process
+        (the soak's stall probe) when it was."""
         if lateness > LATE_S and len(self.late_ticks) < LATE_TICKS_KEPT:
             work, errors, lost = self._previous or (math.nan, 0, False)
             self.late_ticks.append({"tick": tick, "late_ms": 1e3 * lateness, "previous_work_ms": 1e3 * work,
-                                    "previous_errors": errors, "previous_lost": lost})
+                                    "previous_errors": errors, "previous_lost": lost,
+                                    "monotonic_s": time.monotonic()})
 
     def ended(self, work: float, errors: int, lost: bool) -> None:
         """The tick's bus and agent work took ``work`` s, with ``errors`` failed tries."""

@@ -5,6 +5,7 @@ import io
 import os
 import pty
 import termios
+import time
 
 import numpy as np
 import pytest
@@ -140,12 +141,15 @@ def test_a_late_tick_is_described_by_the_tick_before_it():
     times.ended(0.010, errors=0, lost=True)
     times.started(2, 0.001)  # on time: not described
     times.ended(0.010, errors=0, lost=False)
+    before = time.monotonic()
     times.started(3, 0.025)  # late after a short tick: the thread woke up late
+    when = [tick.pop("monotonic_s") for tick in times.late_ticks]
     assert times.late_ticks == [
         {"tick": 1, "late_ms": pytest.approx(50.0), "previous_work_ms": pytest.approx(150.0), "previous_errors": 4,
          "previous_lost": False},
         {"tick": 3, "late_ms": pytest.approx(25.0), "previous_work_ms": pytest.approx(10.0), "previous_errors": 0,
          "previous_lost": False}]
+    assert when[0] <= before <= when[1] <= time.monotonic()  # when they started, on the machine's clock
     for tick in range(4, 30):
         times.started(tick, 0.5)
     assert len(times.late_ticks) == loop.LATE_TICKS_KEPT
