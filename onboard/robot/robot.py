@@ -78,7 +78,8 @@ class Robot:
     def _read(self, dxl_id: int, field, *, alarms_ok: bool = False, retry: Retry | None = None,
               deadline: float | None = None) -> int:
         try:
-            return self.bus.read(dxl_id, field, retry=retry or self.tick_retry.within(deadline))
+            tick = self.tick_retry  # None in patient(): the bus's own retries
+            return self.bus.read(dxl_id, field, retry=retry or (tick and tick.within(deadline)))
         except ServoError as exc:  # the reply carries the value, and an alarm bit
             if alarms_ok and exc.value is not None:
                 return exc.value
@@ -124,7 +125,7 @@ class Robot:
         """A control tick's reads, the state x and the IR reading, retried within one budget
         (``tick_retry.budget_s`` from the first read): each read is tried at least once, none
         again once the budget is spent. CommError: the tick is lost."""
-        budget = self.tick_retry.budget_s
+        budget = self.tick_retry and self.tick_retry.budget_s
         deadline = None if budget is None else time.monotonic() + budget
         return self.read_state(deadline=deadline), self.read_ir(deadline=deadline)
 
