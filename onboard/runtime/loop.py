@@ -56,6 +56,31 @@ class DeadlineClock:
         self._origin, self._tick = None, 0
 
 
+@dataclass
+class Watchdog:
+    """Failed ticks in a row, counted on the run's clock: a lost tick is tolerated, a bus that
+    fails for ``limit_s`` is not."""
+
+    period: float
+    limit_s: float
+    failures: int = 0
+    _first: int = 0  # the clock tick of the first failure in a row
+
+    def ok(self) -> None:
+        self.failures = 0
+
+    def failed(self, tick: int) -> str:
+        """A failed tick at clock tick ``tick`` (``DeadlineClock.ticks``): the fault's words once
+        ticks have failed for ``limit_s``, skipped periods included, else ""."""
+        if not self.failures:
+            self._first = tick
+        self.failures += 1
+        seconds = (tick - self._first + 1) * self.period
+        if round(seconds, 9) < self.limit_s:  # 10 × 0.1 s is 1 s
+            return ""
+        return f"{self.failures} failed ticks in a row ({seconds:.1f} s)"
+
+
 LATE_S = 0.020  # a tick that starts later than this is "late" (the soak's limit)
 LATE_TICKS_KEPT = 10  # late ticks described per episode
 

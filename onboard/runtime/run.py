@@ -51,7 +51,7 @@ from onboard.robot.protocol import LINK_BAUDS, CommError, DynamixelBus, PortErro
 from onboard.robot.robot import Robot, TorqueOff
 from onboard.runlog import open_run_log
 from onboard.runtime.keys import OperatorKeys, legend
-from onboard.runtime.loop import DeadlineClock, TickTimes
+from onboard.runtime.loop import DeadlineClock, TickTimes, Watchdog
 from onboard.runtime.reward import CrawlReward
 
 EXIT_OK, EXIT_STOPPED, EXIT_FAULT = 0, 1, 3
@@ -253,7 +253,8 @@ class Runner:
         commanded = x
         t = action_start = 0.0
         action_x, action_ir, action_goals = x, [], []
-        period = actions = failures = failing_from = bus_errors = 0
+        period = actions = bus_errors = 0
+        watchdog = Watchdog(self.dt, cfg.watchdog_s)
         errors_before = robot.comm_errors  # every failed transaction, the retried ones too
         stale_before = robot.stale_replies
         action_reward = ret = 0.0
@@ -267,15 +268,12 @@ class Runner:
             tick_errors = robot.comm_errors
             try:
                 measured, ir = robot.read_tick()
-                failures = 0
-            except CommError as exc:  # the watchdog: a lost tick is tolerated, a dead bus is not
-                failures += 1
-                failing_from = self.clock.ticks if failures == 1 else failing_from
+                watchdog.ok()
+            except CommError as exc:
                 bus_errors = robot.comm_errors - errors_before
                 times.ended(time.perf_counter() - bus_start, robot.comm_errors - tick_errors, lost=True)
-                failing_s = (self.clock.ticks - failing_from + 1) * self.dt  # skipped periods count too
-                if round(failing_s, 9) >= cfg.watchdog_s:
-                    end, fault = "fault", f"{failures} failed ticks in a row ({failing_s:.1f} s): {exc}"
+                if stopped := watchdog.failed(self.clock.ticks):
+                    end, fault = "fault", f"{stopped}: {exc}"
                 continue
             except (PortError, ServoError) as exc:
                 end, fault = self._failure(exc), str(exc)

@@ -155,6 +155,16 @@ def test_a_late_tick_is_described_by_the_tick_before_it():
     assert len(times.late_ticks) == loop.LATE_TICKS_KEPT
 
 
+def test_the_watchdog_counts_seconds_of_the_clock_skipped_periods_included():
+    dog = loop.Watchdog(period=0.1, limit_s=1.0)
+    assert [dog.failed(t) for t in range(5)] == [""] * 5
+    dog.ok()  # a good tick: the count starts again
+    assert [dog.failed(t) for t in range(10, 19)] == [""] * 9
+    assert dog.failed(19) == "10 failed ticks in a row (1.0 s)"
+    dog.ok()
+    assert dog.failed(30) == "" and dog.failed(39) == "2 failed ticks in a row (1.0 s)"  # 8 periods skipped
+
+
 def test_keys_in_a_pseudo_terminal():
     master, slave = pty.openpty()
     stream, out = os.fdopen(slave, "r"), io.StringIO()
