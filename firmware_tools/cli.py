@@ -6,7 +6,8 @@ unknown field); 3 device errors (port missing/busy/inaccessible, a servo that do
 a failed verification).
 
 No command leaves torque on when it exits, except ``torque on`` and ``move --hold`` (and an
-explicit ``write ... torque_enable 1``).
+explicit ``write ... torque_enable 1``); the torque-off is read back (``common.torque_off``),
+and a servo that does not confirm it is named, exit 3.
 
 ``identify`` and ``ir-calibrate`` live in their own modules and write a user's robot
 description through :mod:`firmware_tools.descfile`.
@@ -28,7 +29,8 @@ from pathlib import Path
 
 from firmware_tools import fields as F
 from firmware_tools import identify, ircal
-from firmware_tools.common import Out, go_to, load_robot, open_link, parse_ids, sigterm_as_interrupt, torque_off
+from firmware_tools.common import (Out, ensure_torque_off, go_to, load_robot, open_link, parse_ids,
+                                   sigterm_as_interrupt, torque_off_on_exit)
 from firmware_tools.link import (LINKS, DeviceError, Link, Refused, UsageError, check_id, not_through_cm5,
                                  resolve_baud)
 from onboard.robot import cm5
@@ -246,13 +248,10 @@ def cmd_move(args, out: Out) -> int:
         wanted = F.deg_to_raw(args.deg)
         goal = min(max(wanted, cw), ccw)
         clamped = goal != wanted or abs(args.deg) > 150
-        try:
+        with torque_off_on_exit(link, [] if args.hold else [args.id]):
             link.write(args.id, "moving_speed", args.speed)
             link.write(args.id, "torque_enable", 1)
             present = go_to(link, args.id, goal, timeout=args.timeout, tolerance=args.tolerance)
-        finally:
-            if not args.hold:
-                torque_off(link, [args.id])
     reached = abs(present - goal) <= args.tolerance
     result = {"id": args.id, "requested_deg": args.deg, "goal": goal, "goal_deg": round(F.raw_to_deg(goal), 2),
               "clamped": clamped, "cw_limit": cw, "ccw_limit": ccw, "present": present,
@@ -378,7 +377,7 @@ def cmd_setup(args, out: Out) -> int:
         result = {"robot": robot.name, "changes": rows, "written": False, "verified": None}
         if not rows:
             out.line("nothing to change: every device already has the wanted values")
-            torque_off(link, [s.id for s in robot.servos])
+            ensure_torque_off(link, [s.id for s in robot.servos])
             result["verified"] = True
             out.data(result)
             return 0
@@ -389,12 +388,12 @@ def cmd_setup(args, out: Out) -> int:
             out.data(result)
             return 1
         servo_ids = [s.id for s in robot.servos]
-        torque_off(link, servo_ids)
+        ensure_torque_off(link, servo_ids)  # before EEPROM writes: limits change under a holding servo
         for r in rows:
             link.write(r["id"], r["field"], r["wanted"])
         result["written"] = True
         bad = [r | {"now": now} for r in rows if (now := link.read(r["id"], r["field"])) != r["wanted"]]
-        torque_off(link, servo_ids)
+        ensure_torque_off(link, servo_ids)
     result["verified"] = not bad
     result["mismatches"] = bad
     out.data(result)
@@ -554,14 +553,12 @@ def cycle_check(link: Link, robot, args) -> dict:
                         "fix": f"`firmware-tools torque off --all --robot {args.robot}` (support a standing robot), "
                                "then run doctor again"}
     body = Robot(link.bus, robot)
-    with sigterm_as_interrupt():
+    with sigterm_as_interrupt(), torque_off_on_exit(link, robot.servo_ids):
         try:
             timing = body.time_cycle(body.read_state(), args.cycles)
         except (CommError, ServoError, PortError) as exc:
             return entry | {"status": "fail", "detail": f"a transaction of the measurement failed: {exc}",
                             "fix": "check the cables and power; `firmware-tools health` shows alarms"}
-        finally:
-            torque_off(link, robot.servo_ids)
     free, ms = timing["free_fraction_p50"], {k.removesuffix("_us"): v / 1e3 for k, v in timing.items()
                                              if k.endswith("_us")}
     hz = 1e3 / ms["period"]

@@ -101,17 +101,57 @@ def open_link(args, baud: float | None = None) -> Link:
     return link.open()
 
 
-def torque_off(link: Link, ids) -> None:
-    """Best effort on every ID: one that fails must not keep the others on. Each write waits
-    for its status (the servo's confirmation) and is retried by the bus layer when the reply
-    is lost, late or corrupt."""
-    for i in ids:
-        if "torque_enable" not in F.table_for(link.models.get(i, F.AX12_MODEL)):
-            continue
-        try:
-            link.write(i, "torque_enable", 0)
-        except DeviceError:
-            pass
+TORQUE_OFF_ROUNDS = 3  # write and read back, up to this many times for a servo that does not confirm
+
+
+def torque_off(link: Link, ids) -> tuple[int, ...]:
+    """Switch the torque off at every servo of ``ids`` and read it back: a servo whose write
+    or read fails, or that still reads torque_enable = 1, is written again, up to
+    ``TORQUE_OFF_ROUNDS`` times. One that fails must not keep the others on. Returns the IDs
+    that did not confirm it (empty: every one reads 0)."""
+    pending = [i for i in ids if "torque_enable" in F.table_for(link.models.get(i, F.AX12_MODEL))]
+    for _ in range(TORQUE_OFF_ROUNDS):
+        for i in pending:
+            try:
+                link.write(i, "torque_enable", 0)
+            except DeviceError:
+                pass  # the read-back below decides
+        pending = [i for i in pending if not _reads_torque_off(link, i)]
+        if not pending:
+            break
+    return tuple(pending)
+
+
+def _reads_torque_off(link: Link, dxl_id: int) -> bool:
+    try:
+        return link.read(dxl_id, "torque_enable") == 0
+    except DeviceError:
+        return False
+
+
+def not_confirmed(ids) -> str:
+    return (f"torque is NOT confirmed off for ID(s) {', '.join(map(str, ids))} (no answer, or still on): switch "
+            "the robot's power off")
+
+
+def ensure_torque_off(link: Link, ids) -> None:
+    """:func:`torque_off`; DeviceError naming the servos that did not confirm it."""
+    if unconfirmed := torque_off(link, ids):
+        raise DeviceError(not_confirmed(unconfirmed))
+
+
+@contextmanager
+def torque_off_on_exit(link: Link, ids):
+    """The torque of ``ids`` off, verified, however the block ends. After a block that raised, a
+    servo that did not confirm is named on stderr and the block's own error goes on; after one
+    that did not, it is a DeviceError (exit 3)."""
+    try:
+        yield
+    except BaseException:
+        if unconfirmed := torque_off(link, ids):
+            print(f"firmware-tools: {not_confirmed(unconfirmed)}", file=sys.stderr, flush=True)
+        raise
+    ensure_torque_off(link, ids)
 
 
 def go_to(link: Link, dxl_id: int, goal: int, *, timeout: float, tolerance: int) -> int:

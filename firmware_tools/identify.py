@@ -39,7 +39,7 @@ from datetime import datetime, timezone
 from firmware_tools import descfile
 from firmware_tools import fields as F
 from firmware_tools.common import (Out, go_to, open_link, parse_ids, require_terminal, sigterm_as_interrupt,
-                                   torque_off)
+                                   torque_off_on_exit)
 from firmware_tools.link import DeviceError, Link, Refused, UsageError
 from onboard.robot.description import RobotDescription, Servo, parse_description
 
@@ -86,7 +86,7 @@ def nudge(link: Link, dxl_id: int, joint: Servo, args) -> dict:
     home = min(max(start, lo), hi)
     move = {"timeout": args.timeout, "tolerance": args.tolerance}
     moved = []
-    try:
+    with torque_off_on_exit(link, [dxl_id]):
         link.write(dxl_id, "moving_speed", args.speed)
         link.write(dxl_id, "goal_position", home)  # hold still when the torque comes on
         link.write(dxl_id, "torque_enable", 1)
@@ -97,8 +97,6 @@ def nudge(link: Link, dxl_id: int, joint: Servo, args) -> dict:
             at_centre = go_to(link, dxl_id, centre, **move)
             time.sleep(PAUSE_S)
         go_to(link, dxl_id, home, **move)
-    finally:
-        torque_off(link, [dxl_id])
     result["moved_deg"] = round(moved[0] * DEG_PER_UNIT, 1)
     # followed: every nudge went the commanded way by at least half the amplitude
     result["followed"] = all(m * direction >= 0.5 * abs(target - centre) for m in moved)
@@ -276,15 +274,13 @@ def cmd_identify(args, out: Out) -> int:
             out.tell(f"identify {robot.name} ({source}) on {link.where}; the joints:")
             out.tell(textwrap.fill("  ".join(f"{k}:{n}" for k, n in enumerate(names, 1)), 100,
                                    initial_indent="  ", subsequent_indent="  ", break_on_hyphens=False))
-        try:
+        with torque_off_on_exit(link, ids):
             for dxl_id in session.order:
                 try:
                     records.append(session.one(link, dxl_id, interactive))
                 except _Stop:
                     stopped = True
                     break
-        finally:
-            torque_off(link, ids)
     result = {"robot": robot.name, "source": source, "servos": records, "stopped": stopped, "changes": [],
               "written": None}
     if not interactive:

@@ -126,6 +126,53 @@ def test_move_clamps_and_leaves_torque_off(cli, vb, no_torque):
     assert abs(out["present"] - F.deg_to_raw(20)) <= 8
 
 
+def _losing_torque_off_writes(monkeypatch, dxl_id: int, lost: int | None):
+    """Link.write with the first ``lost`` torque-off writes to ``dxl_id`` lost on the way (None:
+    all of them): the servo keeps its torque, as one whose packets a bad cable drops would."""
+    from firmware_tools.link import Link
+
+    write, dropped = Link.write, []
+
+    def lossy(self, i, name, value, **kwargs):
+        if i == dxl_id and name == "torque_enable" and value == 0 and (lost is None or len(dropped) < lost):
+            dropped.append(i)
+            return
+        write(self, i, name, value, **kwargs)
+
+    monkeypatch.setattr(Link, "write", lossy)
+    return dropped
+
+
+def test_torque_off_is_read_back_and_written_again(cli, vb, monkeypatch, no_torque):
+    dropped = _losing_torque_off_writes(monkeypatch, 3, lost=1)
+    code, out, err = cli("move", "--id", "3", "--deg", "20", json_out=True)
+    assert code == 0 and out["torque"] == "off" and dropped == [3], err
+    assert no_torque()  # the read-back saw torque on and wrote it again
+
+
+def test_torque_off_that_never_confirms_is_a_device_fault_naming_the_servo(cli, vb, monkeypatch):
+    dropped = _losing_torque_off_writes(monkeypatch, 3, lost=None)
+    code, _, err = cli("move", "--id", "3", "--deg", "20")
+    assert code == 3 and len(dropped) == 3 and vb.world.tables[3].value("torque_enable") == 1
+    assert err.count("\n") == 1 and "torque is NOT confirmed off for ID(s) 3" in err and "power off" in err
+    monkeypatch.undo()
+    assert cli("torque", "off", "--all")[0] == 0
+
+
+def test_torque_off_on_exit_after_an_error_names_the_servo_and_keeps_the_error(vb, monkeypatch, capsys):
+    from firmware_tools.common import torque_off_on_exit
+    from firmware_tools.link import Link
+
+    _losing_torque_off_writes(monkeypatch, 3, lost=None)
+    with Link(vb.port, 1_000_000, latency_ms=50).open() as link:
+        link.write(3, "torque_enable", 1)
+        with pytest.raises(RuntimeError, match="the block's own"):
+            with torque_off_on_exit(link, [1, 3]):
+                raise RuntimeError("the block's own error")
+    assert "torque is NOT confirmed off for ID(s) 3 " in capsys.readouterr().err
+    assert vb.world.tables[1].value("torque_enable") == 0  # the other one went off
+
+
 def test_set_id_takes_effect_and_refuses_clash(cli):
     code, _, err = cli("set-id", "--id", "5", "--new", "6")
     assert code == 2 and "already taken" in err
