@@ -9,6 +9,7 @@ import os
 import pty
 import re
 import select
+import signal
 import subprocess
 import sys
 import time
@@ -60,7 +61,8 @@ class PtySession:
     def __init__(self, argv: list[str], timeout: float = 60.0, stdout: Path | None = None) -> None:
         self.master, slave = pty.openpty()
         with open(stdout, "wb") if stdout else contextlib.nullcontext(slave) as out:
-            self.proc = subprocess.Popen([sys.executable, "-m", "firmware_tools.cli", *argv],
+            # -X faulthandler: a child that hangs is sent SIGABRT by wait(), and prints its stacks
+            self.proc = subprocess.Popen([sys.executable, "-X", "faulthandler", "-m", "firmware_tools.cli", *argv],
                                          stdin=slave, stdout=out, stderr=slave, close_fds=True)
         os.close(slave)
         self.seen, self.pos, self.timeout = b"", 0, timeout
@@ -107,12 +109,21 @@ class PtySession:
             self.send(line + "\n")
 
     def wait(self) -> int:
-        """Read to the end of the output; the exit code."""
+        """Read to the end of the output; the exit code. A child still running after the
+        timeout is sent SIGABRT, and the failure shows the stacks it printed."""
         deadline = time.monotonic() + self.timeout
         while time.monotonic() < deadline and self._read(0.2):
             if self.proc.poll() is not None and not select.select([self.master], [], [], 0)[0]:
                 break
-        return self.proc.wait(timeout=10)
+        try:
+            return self.proc.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            self.proc.send_signal(signal.SIGABRT)
+            end = time.monotonic() + 5
+            while time.monotonic() < end and self._read(0.2):
+                pass
+            raise AssertionError(f"the command had not exited {self.timeout + 10:g} s on; its output and "
+                                 f"stacks:\n{self.text}") from None
 
     def close(self) -> None:
         if self.proc.poll() is None:
