@@ -103,8 +103,9 @@ def _run_options(parser: argparse.ArgumentParser, defaults: dict[str, str]) -> N
     parser.add_argument("--max-episode-seconds", type=positive_number,
                         help="end each episode after this many simulated seconds (default: the task's 20 s; "
                              "smaller for quick checks)")
-    parser.add_argument("--physics-dt", type=positive_number, help="physics step in s; must divide the 5 ms control "
-                                                                  "period (default: the world's step, 5 ms)")
+    parser.add_argument("--physics-dt", type=positive_number,
+                        help="physics step in s; must divide the 5 ms control period (default: the task's step, "
+                             "5 ms; 1.25 ms for crawl-4dof and turn, which start lying)")
     parser.add_argument("--action-records", metavar="WHICH",
                         help="episodes whose actions are logged: all, none, every-K, last-N, or a comma list "
                              f"(default: {defaults['action_records']}: the learning's progress and the acquired "

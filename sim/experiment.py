@@ -49,7 +49,7 @@ class RunConfig:
     seed: int = 0
     episodes: int = 1000
     max_episode_seconds: float | None = None  # None: the task's 20 s
-    physics_dt: float | None = None  # None: the world's default step
+    physics_dt: float | None = None  # None: the task's step (sim.humanoid.tasks)
     action_records: str = "every-100,last-10"  # see ActionRecords
     checkpoint_every: int = 100
     agent: str | None = None  # start from this agent file or log's last checkpoint (sim run --agent)

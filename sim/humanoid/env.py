@@ -79,10 +79,12 @@ class ActionInfo:
 
 class HumanoidEnv:
     def __init__(self, condition: str | Condition, task: str | Task | None = None, *,
-                 physics_dt: float | None = None, physics: PhysicsConfig = PhysicsConfig(),
+                 physics_dt: float | None = None, physics: PhysicsConfig | None = None,
                  servo: ServoConfig = ServoConfig(), touch: TouchConfig = TouchConfig(), visual: bool = True) -> None:
         cond = find_condition(condition) if isinstance(condition, str) else condition
         self.task: Task = find_task(task or default_task(cond.n_dof)) if not isinstance(task, Task) else task
+        if physics is None:  # the world's settings at the task's own step
+            physics = PhysicsConfig() if self.task.physics_dt is None else PhysicsConfig(dt=self.task.physics_dt)
         if physics_dt is not None:
             physics = dataclasses.replace(physics, dt=physics_dt)
         self.config = EnvConfig(cond.name, self.task, physics, servo, touch)

@@ -12,6 +12,10 @@ import math
 from dataclasses import dataclass
 
 TERMS = ("move", "rotation", "turn", "planar", "step_cost")  # the integrated terms, in rate() order
+# The tasks that start lying keep the torso 3.5 cm above the floor, and at the world's 5 ms step
+# its floor contacts last longer: random rollouts were charged 1.8-2.2x the falls of the 0.625 ms
+# reference (2.5 ms: 1.4x; 1.25 ms: 1.0x; tests/sim/test_humanoid_env.py holds it).
+LYING_PHYSICS_DT = 0.00125
 
 
 @dataclass(frozen=True)
@@ -39,6 +43,7 @@ class Task:
     falls: tuple[FallPenalty, ...] = ()
     max_time: float = 20.0  # s: the episode ends when t reaches it
     min_return: float = -40.0  # or when the return drops below this
+    physics_dt: float | None = None  # s: the physics step this task needs (None: the world's default)
 
     def rate(self, v: tuple[float, float, float], w: tuple[float, float, float], ez: tuple[float, float],
              torque_norm: float) -> tuple[float, ...]:
@@ -55,10 +60,10 @@ TASKS: dict[str, Task] = {
     "crawl": Task("crawl", "standing", forward=50.0, falls=(FallPenalty(("torso", "head"), 4.0),)),
     # eq. 12–14, for the 4-DoF configuration
     "crawl-4dof": Task("crawl-4dof", "lying", heading=50.0, rotation_cost=5.0,
-                       falls=(FallPenalty(("torso", "head"), 4.0),)),
+                       falls=(FallPenalty(("torso", "head"), 4.0),), physics_dt=LYING_PHYSICS_DT),
     # eq. 15–17: r'_fd = 4 for the body, 0.1 for the head
     "turn": Task("turn", "lying", turn=2.5, planar_cost=0.5,
-                 falls=(FallPenalty(("torso",), 4.0), FallPenalty(("head",), 0.1))),
+                 falls=(FallPenalty(("torso",), 4.0), FallPenalty(("head",), 0.1)), physics_dt=LYING_PHYSICS_DT),
 }
 
 

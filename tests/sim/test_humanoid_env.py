@@ -8,7 +8,10 @@ Stated tolerances, against the fine reference (0.625 ms, 50 solver iterations):
 - scripted rollouts that fall (5 seeds, 3 s) have their first two falls in the same actions,
   which start within FALL_TIME_TOLERANCE of the reference's (measured: at most 0.025 s), and
   as many falls within one (measured: 5–9 falls, the same count in 3 of 5);
-- over random-target rollouts the mean return does not depend on the step (the slow test).
+- over random-target rollouts the mean return does not depend on the step (the slow test);
+- the tasks that start lying (crawl-4dof, turn), at their own 1.25 ms step, are charged as many
+  falls over 48 random 5 s rollouts as the reference within LYING_FALLS_TOLERANCE (the slow
+  test; measured on turn: 51 against 52; the 5 ms step: 94, 2.5 ms: 74).
 """
 from __future__ import annotations
 
@@ -27,7 +30,7 @@ from sim.humanoid import model
 from sim.humanoid.bench import learning_speed
 from sim.humanoid.env import HumanoidEnv
 from sim.humanoid.episode import make_agent, run_episode
-from sim.humanoid.tasks import TERMS, FallPenalty, task
+from sim.humanoid.tasks import LYING_PHYSICS_DT, TERMS, FallPenalty, task
 from sim.humanoid import world as world_module
 from sim.humanoid.world import PhysicsConfig
 
@@ -377,3 +380,46 @@ def test_config_and_speed_report():
 def test_physics_step_must_divide_the_control_period():
     with pytest.raises(ValueError, match="divide"):
         HumanoidEnv("5dof-grid", "crawl", physics_dt=1 / 240)
+
+
+def test_the_tasks_that_start_lying_step_at_their_own_physics_step():
+    for name, dt in (("crawl", 0.005), ("crawl-4dof", LYING_PHYSICS_DT), ("turn", LYING_PHYSICS_DT)):
+        with HumanoidEnv("4dof-grid" if name != "crawl" else "5dof-grid", name, visual=False) as env:
+            assert env.config.physics.dt == dt and env.substeps == round(CONTROL_PERIOD / dt)
+            assert env.config.to_dict()["physics"]["dt"] == dt  # into every run header
+    with HumanoidEnv("4dof-grid", "turn", physics_dt=0.0025, visual=False) as env:
+        assert env.config.physics.dt == 0.0025  # --physics-dt wins
+    with HumanoidEnv("4dof-grid", "turn", physics=FINE, visual=False) as env:
+        assert env.config.physics == FINE  # so does a whole PhysicsConfig (a replay's, from its log)
+
+
+LYING_FALLS_TOLERANCE = 0.2  # of the reference's count, plus 4 falls of Poisson noise
+
+
+def lying_falls(task_name: str, physics: PhysicsConfig, seeds: range, seconds: float = 5.0) -> int:
+    """Falls charged over random BFTrans rollouts of a task that starts lying."""
+    count = 0
+    with HumanoidEnv("4dof-grid", task_name, physics=physics, visual=False) as env:
+        for seed in seeds:
+            script = random_script("4dof-grid", seed, actions=200)
+            x, k = env.reset(), 0
+            while env.t < seconds - 1e-9:
+                g, q_trg = script[k % len(script)]
+                _, x, done, info = env.run(bftrans(x, 4, g, q_trg))
+                count += len(info.falls)
+                k += 1
+                if done:
+                    break
+    return count
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("task_name", ["turn", "crawl-4dof"])
+def test_lying_falls_do_not_depend_on_the_step(task_name):
+    """Lying, the torso is 3.5 cm above the floor and grazes it often; single rollouts are chaotic,
+    so the count over many is compared."""
+    seeds = range(48)
+    ours = lying_falls(task_name, PhysicsConfig(dt=LYING_PHYSICS_DT), seeds)
+    reference = lying_falls(task_name, FINE, seeds)
+    assert reference >= 20  # these rollouts do fall
+    assert abs(ours - reference) <= LYING_FALLS_TOLERANCE * reference + 4, (ours, reference)
