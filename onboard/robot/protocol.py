@@ -23,7 +23,7 @@ reply). So requests are sent with the SDK's ``txPacket`` and status packets fram
 
 The SDK's ``PortHandler`` opens pyserial with ``timeout=0`` and its ``rxPacket`` loops on
 ``readPort`` until the packet timeout: a busy wait that took ≈ 60 % of a core (two thirds of
-it system time) in a lockstep run, starving the emulator on a 2-core machine. ``_WaitingPort``
+it system time) in a lockstep run, starving the emulator on a 2-core machine. ``WaitingPort``
 makes ``readPort`` wait in ``select`` until a byte comes or the packet deadline passes.
 
 Packet timeouts come from the link (:class:`TimeoutPolicy`): both packets' wire time at the
@@ -188,7 +188,7 @@ class TimeoutPolicy:
                 f"{self.margin_s * 1e3:g} ms")
 
 
-class _WaitingPort(sdk.PortHandler):
+class WaitingPort(sdk.PortHandler):
     """dynamixel_sdk's PortHandler that counts the flushes that drop something, and whose
     ``readPort`` sleeps in ``select`` until a byte is there or the packet deadline has passed
     instead of returning at once: the SDK's ``rxPacket`` calls it in a loop, which otherwise
@@ -225,7 +225,7 @@ class DynamixelBus:
         self.byte_time = 10.0 / self.baud  # 8N1: ten bits a byte
         self.timing = TimeoutPolicy.for_link(port, self.baud, link, latency_ms=latency_ms, lockstep=lockstep)
         self.retry = retry
-        self._port = _WaitingPort(port)
+        self._port = WaitingPort(port)
         self._packet = sdk.PacketHandler(1.0)
         self._open = False
         self.comm_errors = 0  # failed tries (no reply, corrupt reply), the retried ones included

@@ -14,9 +14,9 @@ import time
 import dynamixel_sdk.port_handler as sdk_port
 import pytest
 import serial
-from dynamixel_sdk import (COMM_RX_CORRUPT, COMM_RX_TIMEOUT, COMM_SUCCESS, GroupSyncWrite, PacketHandler,
-                           PortHandler)
+from dynamixel_sdk import COMM_RX_CORRUPT, COMM_RX_TIMEOUT, COMM_SUCCESS, GroupSyncWrite, PacketHandler
 
+from onboard.robot.protocol import WaitingPort
 from sim.bioloid.bus import (BROADCAST_ID, LINK_NAME, EmulatedBus, device_bps, instruction_packet,
                              measure_read_round_trip)
 from sim.bioloid.controltable import (AX12_FIELDS, AXS1_FIELDS, ERR_ANGLE, ERR_CHECKSUM, ERR_INSTRUCTION,
@@ -30,9 +30,11 @@ PORT_ERRORS = (serial.SerialException, OSError, termios.error)
 
 # dynamixel_sdk waits tx + 2·LATENCY_TIMER + 2 ms for a status packet. Patched lower (4 ms →
 # misses cost 10 ms, 8 ms → 18 ms) the file ran in ≈3 s alone but failed now and then when
-# three copies ran at once on a 2-core machine (the SDK busy-polls the port, so a loaded
-# machine delays the bus's thread); at the SDK's own 16 ms (34 ms per miss) it takes ≈5 s and
-# held up under that load. Lower it here when the machine is known to be idle.
+# three copies ran at once on a 2-core machine; at the SDK's own 16 ms (34 ms per miss) it takes
+# ≈5 s. The SDK's own PortHandler busy-polls the port from the test's thread, which then holds
+# the interpreter from the emulated bus's thread in the same process: with more busy processes
+# than cores that failed 6 transactions in 4 runs of this file; the port onboard uses
+# (WaitingPort: the same SDK, waiting in select) none.
 SDK_LATENCY_TIMER_MS = 16
 
 
@@ -55,7 +57,7 @@ class Rig:
         self.bus = EmulatedBus(tables, faults=self.faults, on_tick=self._tick, link_dir=tmp_path, **kw)
         self.path = self.bus.start()
         self.ph = PacketHandler(1.0)
-        self.port = PortHandler(self.path)
+        self.port = WaitingPort(self.path)
         assert self.port.openPort()
 
     def _tick(self):
@@ -583,7 +585,7 @@ def test_unplug_and_plug(rig):
         result = None
     assert result != COMM_SUCCESS
     rig.port.is_using = False
-    other = PortHandler(path)
+    other = WaitingPort(path)
     with pytest.raises(serial.SerialException):
         other.openPort()
     rig.bus.unplug()  # idempotent
@@ -627,7 +629,7 @@ def test_on_tick_runs_outside_table_locks(tmp_path):
         th.join()
 
     bus = EmulatedBus(tables, on_tick=on_tick, link_dir=tmp_path)
-    port = PortHandler(bus.start())
+    port = WaitingPort(bus.start())
     try:
         assert port.openPort()
         ph = PacketHandler(1.0)

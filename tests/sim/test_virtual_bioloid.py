@@ -13,6 +13,7 @@ import dynamixel_sdk as sdk
 import pybullet as p
 import pytest
 
+from onboard.robot.protocol import WaitingPort
 from sim.bioloid.robots import kit_name
 from sim.bioloid.server import VirtualBioloid
 from sim.cli import main as sim_main
@@ -28,7 +29,7 @@ def fast_timeouts(monkeypatch):
 
 
 def _open(path: str):
-    port, packet = sdk.PortHandler(path), sdk.PacketHandler(1.0)
+    port, packet = WaitingPort(path), sdk.PacketHandler(1.0)  # onboard's: waits in select, no spinning
     assert port.openPort() and port.setBaudRate(1_000_000)
     return port, packet
 

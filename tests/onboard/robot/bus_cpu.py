@@ -20,12 +20,12 @@ import time
 import dynamixel_sdk as sdk
 
 from onboard.robot.description import load_description
-from onboard.robot.protocol import DynamixelBus, Retry, _WaitingPort
+from onboard.robot.protocol import DynamixelBus, Retry, WaitingPort
 from onboard.robot.robot import Robot
 from onboard.runtime.virtual import VirtualRobotProcess
 
 
-class SpinningPort(_WaitingPort):
+class SpinningPort(WaitingPort):
     """The reference: dynamixel_sdk's readPort (non-blocking, so rxPacket busy-polls)."""
 
     def readPort(self, length):
@@ -64,7 +64,7 @@ def measure(port_class, ticks: int) -> dict:
 
 def main() -> int:
     ticks = int(sys.argv[1]) if len(sys.argv) > 1 else 300
-    results = [measure(SpinningPort, ticks), measure(_WaitingPort, ticks)]
+    results = [measure(SpinningPort, ticks), measure(WaitingPort, ticks)]
     print(json.dumps(results, indent=1))
     spin, wait = results
     ratio = (spin["client_user_pct"] + spin["client_system_pct"]) / max(
