@@ -15,7 +15,9 @@ bootstrap interval over runs (:func:`offline.stats.bootstrap_difference`); its v
   reach zero; the table gives it);
 - **not informative** when every run of the panel ended each of its last episodes at the
   return floor (the task's −40): the returns then differ only by how far the last action
-  overshot the floor, which says nothing about the methods (see :func:`at_the_floor`).
+  overshot the floor, which says nothing about the methods (see :func:`at_the_floor`);
+- **too few runs** when either method has fewer than ``MIN_RUNS`` runs: a bootstrap over one or
+  two runs is no interval (the numbers are still given).
 
 "Learns fastest" and "converges faster" use the first episode at which a method's low-passed
 (Figs. 12–13) mean over runs passes ``fraction`` of the way from the panel's start (the mean of
@@ -38,6 +40,8 @@ from offline.stats import bootstrap_difference
 
 HOLDS, DIRECTION, FAILS, UNTESTED = "holds", "holds in direction only", "does not hold", "not run"
 AT_FLOOR = "not informative (every run at the return floor)"
+MIN_RUNS = 3  # per method, for a verdict
+TOO_FEW = f"too few runs (fewer than {MIN_RUNS} a method)"
 FLOOR_END = "return-floor"  # the end reason of an episode cut off below the task's minimum return
 
 
@@ -148,19 +152,25 @@ def claims_table(panels: Mapping[str, Runs], claims: Sequence[Claim], last: int 
             runs = panels.get(name)
             diff, low, high = compare(runs, claim.a, claim.b, last, n_boot=n_boot) if runs else (np.nan,) * 3
             said = verdict(diff, low, high, at_least=claim.at_least)
-            if said != UNTESTED and at_the_floor(runs, last):
+            if said != UNTESTED and min(_run_count(runs, m) for m in (claim.a, claim.b)) < MIN_RUNS:
+                said = TOO_FEW
+            elif said != UNTESTED and at_the_floor(runs, last):
                 said = AT_FLOOR
             rows.append({"claim": claim.name, "panel": name, "comparison": f"{claim.a} {'≥' if claim.at_least else '>'} "
                          f"{claim.b}", "diff": diff, "ci_low": low, "ci_high": high, "verdict": said})
     return pd.DataFrame(rows, columns=["claim", "panel", "comparison", "diff", "ci_low", "ci_high", "verdict"])
 
 
+def _run_count(runs: Runs, method: str) -> int:
+    return int((runs.runs["method"] == method).sum())
+
+
 def overall(verdicts: Iterable[str]) -> str:
     """A claim over several panels: holds if it holds in each, in direction if each points its way."""
     verdicts = list(verdicts)
-    tested = [v for v in verdicts if v not in (UNTESTED, AT_FLOOR)]
+    tested = [v for v in verdicts if v not in (UNTESTED, AT_FLOOR, TOO_FEW)]
     if not tested:
-        return AT_FLOOR if AT_FLOOR in verdicts else UNTESTED
+        return next((v for v in (AT_FLOOR, TOO_FEW) if v in verdicts), UNTESTED)
     if all(v == HOLDS for v in tested):
         return HOLDS
     return DIRECTION if all(v in (HOLDS, DIRECTION) for v in tested) else FAILS

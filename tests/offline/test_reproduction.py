@@ -107,6 +107,18 @@ def test_a_panel_whose_runs_all_end_at_the_return_floor_is_not_informative():
     assert rp.overall([rp.AT_FLOOR, rp.HOLDS]) == rp.HOLDS
 
 
+def test_a_method_with_fewer_than_three_runs_gets_no_verdict():
+    """One run a method gives a zero-width "interval": the numbers stay, the verdict does not."""
+    rng = np.random.default_rng(1)
+    claim = [rp.Claim("C4", ("panel",), "dcob", "wf-dcob", at_least=True)]
+    for n_wf, expected in ((1, rp.TOO_FEW), (2, rp.TOO_FEW), (3, rp.HOLDS)):
+        runs = synthetic({"dcob": [rng.normal(10, 0.1, 20) for _ in range(3)],
+                          "wf-dcob": [rng.normal(0, 0.1, 20) for _ in range(n_wf)]})
+        table = rp.claims_table({"panel": runs}, claim, n_boot=500)
+        assert table["verdict"].tolist() == [expected] and table["diff"].iloc[0] == pytest.approx(10, abs=0.2)
+    assert rp.overall([rp.TOO_FEW, rp.UNTESTED]) == rp.TOO_FEW and rp.overall([rp.TOO_FEW, rp.HOLDS]) == rp.HOLDS
+
+
 @pytest.fixture(scope="module")
 def panel_dir(toy_logs, tmp_path_factory) -> Path:
     """Two panels of Fig. 8 made of real (toy-maze) logs; the others missing."""
