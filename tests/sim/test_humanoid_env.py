@@ -61,16 +61,23 @@ class Constant:
         return self.q
 
 
-def scripted_return(env: HumanoidEnv, script, seconds: float) -> float:
-    x = env.reset()
-    n = env.condition.n_dof
-    k = 0
+def scripted_rollout(env: HumanoidEnv, script, seconds: float):
+    """From a reset, the script's (duration, target) BFTrans actions in turn for ``seconds`` or
+    until the episode ends; yields (action index, its start time, its ActionInfo)."""
+    x, k = env.reset(), 0
     while env.t < seconds - 1e-9:
         g, q_trg = script[k % len(script)]
-        _, x, done, _ = env.run(bftrans(x, n, g, q_trg))
+        start = env.t
+        _, x, done, info = env.run(bftrans(x, env.condition.n_dof, g, q_trg))
+        yield k, start, info
         k += 1
         if done:
             break
+
+
+def scripted_return(env: HumanoidEnv, script, seconds: float) -> float:
+    for _ in scripted_rollout(env, script, seconds):
+        pass
     return env.episode_return
 
 
@@ -268,17 +275,7 @@ def random_script(cond: str, seed: int, actions: int = 30) -> list:
 def fall_starts(physics: PhysicsConfig, script, seconds: float) -> list[tuple[int, float]]:
     """(action index, start time) of every action of the rollout that was charged a fall."""
     with HumanoidEnv("5dof-grid", "crawl", physics=physics) as env:
-        x, starts, k = env.reset(), [], 0
-        while env.t < seconds - 1e-9:
-            g, q_trg = script[k % len(script)]
-            start = env.t
-            _, x, done, info = env.run(bftrans(x, 5, g, q_trg))
-            if info.falls:
-                starts.append((k, start))
-            k += 1
-            if done:
-                break
-    return starts
+        return [(k, start) for k, start, info in scripted_rollout(env, script, seconds) if info.falls]
 
 
 @pytest.mark.parametrize("seed", range(5))
@@ -398,19 +395,9 @@ LYING_FALLS_TOLERANCE = 0.2  # of the reference's count, plus 4 falls of Poisson
 
 def lying_falls(task_name: str, physics: PhysicsConfig, seeds: range, seconds: float = 5.0) -> int:
     """Falls charged over random BFTrans rollouts of a task that starts lying."""
-    count = 0
     with HumanoidEnv("4dof-grid", task_name, physics=physics, visual=False) as env:
-        for seed in seeds:
-            script = random_script("4dof-grid", seed, actions=200)
-            x, k = env.reset(), 0
-            while env.t < seconds - 1e-9:
-                g, q_trg = script[k % len(script)]
-                _, x, done, info = env.run(bftrans(x, 4, g, q_trg))
-                count += len(info.falls)
-                k += 1
-                if done:
-                    break
-    return count
+        return sum(len(info.falls) for seed in seeds
+                   for _, _, info in scripted_rollout(env, random_script("4dof-grid", seed, actions=200), seconds))
 
 
 @pytest.mark.slow
