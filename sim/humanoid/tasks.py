@@ -13,8 +13,8 @@ from dataclasses import dataclass
 
 TERMS = ("move", "rotation", "turn", "planar", "step_cost")  # the integrated terms, in rate() order
 # The tasks that start lying keep the torso 3.5 cm above the floor, and at the world's 5 ms step
-# its floor contacts last longer: random rollouts were charged 1.8-2.2x the falls of the 0.625 ms
-# reference (2.5 ms: 1.4x; 1.25 ms: 1.0x; tests/sim/test_humanoid_env.py holds it).
+# its floor contacts last longer: random rollouts were charged 2.3-2.6x the fall penalty of the
+# 0.625 ms reference (2.5 ms: 1.5x; 1.25 ms: 1.15-1.2x; tests/sim/test_humanoid_env.py holds it).
 LYING_PHYSICS_DT = 0.00125
 
 

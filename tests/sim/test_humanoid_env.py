@@ -9,9 +9,10 @@ Stated tolerances, against the fine reference (0.625 ms, 50 solver iterations):
   which start within FALL_TIME_TOLERANCE of the reference's (measured: at most 0.025 s), and
   as many falls within one (measured: 5–9 falls, the same count in 3 of 5);
 - over random-target rollouts the mean return does not depend on the step (the slow test);
-- the tasks that start lying (crawl-4dof, turn), at their own 1.25 ms step, are charged as many
-  falls over 48 random 5 s rollouts as the reference within LYING_FALLS_TOLERANCE (the slow
-  test; measured on turn: 51 against 52; the 5 ms step: 94, 2.5 ms: 74).
+- the tasks that start lying (crawl-4dof, turn), at their own 1.25 ms step, are charged the
+  reference's fall penalty over 96 random 5 s rollouts within LYING_FALLS_TOLERANCE, and the
+  5 ms step is not (the slow test; measured: turn 220 against 191, crawl-4dof 272 against 224;
+  turn at 0.3125 ms: 150, so the reference itself is not converged for these grazing contacts).
 """
 from __future__ import annotations
 
@@ -390,13 +391,13 @@ def test_the_tasks_that_start_lying_step_at_their_own_physics_step():
         assert env.config.physics == FINE  # so does a whole PhysicsConfig (a replay's, from its log)
 
 
-LYING_FALLS_TOLERANCE = 0.2  # of the reference's count, plus 4 falls of Poisson noise
+LYING_FALLS_TOLERANCE = 0.3  # of the reference's penalty: halves of the 96 rollouts differ by up to 50 %
 
 
-def lying_falls(task_name: str, physics: PhysicsConfig, seeds: range, seconds: float = 5.0) -> int:
-    """Falls charged over random BFTrans rollouts of a task that starts lying."""
+def lying_fall_penalty(task_name: str, physics: PhysicsConfig, seeds: range, seconds: float = 5.0) -> float:
+    """Fall penalty charged over random BFTrans rollouts of a task that starts lying."""
     with HumanoidEnv("4dof-grid", task_name, physics=physics, visual=False) as env:
-        return sum(len(info.falls) for seed in seeds
+        return sum(info.fall_penalty for seed in seeds
                    for _, _, info in scripted_rollout(env, random_script("4dof-grid", seed, actions=200), seconds))
 
 
@@ -404,9 +405,11 @@ def lying_falls(task_name: str, physics: PhysicsConfig, seeds: range, seconds: f
 @pytest.mark.parametrize("task_name", ["turn", "crawl-4dof"])
 def test_lying_falls_do_not_depend_on_the_step(task_name):
     """Lying, the torso is 3.5 cm above the floor and grazes it often; single rollouts are chaotic,
-    so the count over many is compared."""
-    seeds = range(48)
-    ours = lying_falls(task_name, PhysicsConfig(dt=LYING_PHYSICS_DT), seeds)
-    reference = lying_falls(task_name, FINE, seeds)
-    assert reference >= 20  # these rollouts do fall
-    assert abs(ours - reference) <= LYING_FALLS_TOLERANCE * reference + 4, (ours, reference)
+    so the penalty over many is compared. The world's 5 ms step must fail the same test."""
+    seeds = range(96)
+    reference = lying_fall_penalty(task_name, FINE, seeds)
+    assert reference >= 100  # these rollouts do fall
+    ours = lying_fall_penalty(task_name, PhysicsConfig(dt=LYING_PHYSICS_DT), seeds)
+    assert abs(ours - reference) <= LYING_FALLS_TOLERANCE * reference, (ours, reference)
+    coarse = lying_fall_penalty(task_name, PhysicsConfig(dt=0.005), seeds)
+    assert coarse > (1 + LYING_FALLS_TOLERANCE) * reference, (coarse, reference)
