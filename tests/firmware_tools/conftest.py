@@ -60,10 +60,17 @@ class PtySession:
 
     def __init__(self, argv: list[str], timeout: float = 60.0, stdout: Path | None = None) -> None:
         self.master, slave = pty.openpty()
-        with open(stdout, "wb") if stdout else contextlib.nullcontext(slave) as out:
-            # -X faulthandler: a child that hangs is sent SIGABRT by wait(), and prints its stacks
-            self.proc = subprocess.Popen([sys.executable, "-X", "faulthandler", "-m", "firmware_tools.cli", *argv],
-                                         stdin=slave, stdout=out, stderr=slave, close_fds=True)
+        # A child inherits an ignored SIGINT (a suite started in the background, `nohup … &`), and
+        # Python then keeps ignoring it; a handler, unlike SIG_IGN, is reset to the default by exec,
+        # so the child gets Ctrl-C as it would from a terminal.
+        previous = signal.signal(signal.SIGINT, signal.default_int_handler)
+        try:
+            with open(stdout, "wb") if stdout else contextlib.nullcontext(slave) as out:
+                # -X faulthandler: a child that hangs is sent SIGABRT by wait(), and prints its stacks
+                self.proc = subprocess.Popen([sys.executable, "-X", "faulthandler", "-m", "firmware_tools.cli",
+                                              *argv], stdin=slave, stdout=out, stderr=slave, close_fds=True)
+        finally:
+            signal.signal(signal.SIGINT, previous)
         os.close(slave)
         self.seen, self.pos, self.timeout = b"", 0, timeout
 

@@ -15,6 +15,7 @@ import dynamixel_sdk as sdk
 import pytest
 import serial
 
+from onboard.robot.protocol import WaitingPort
 from sim.bioloid.bus import EmulatedBus
 from sim.bioloid.cm5 import BAUD, LINK_NAME, PROMPT, TOSS_REPLY, VirtualCM5
 from sim.bioloid.controltable import ax12, axs1
@@ -55,7 +56,9 @@ def _read_until(port: serial.Serial, text: bytes, seconds: float = 5.0) -> bytes
 
 
 def _sdk(path: str):
-    port, packet = sdk.PortHandler(path), sdk.PacketHandler(1.0)
+    # onboard's port (the SDK, waiting in select): the SDK's own busy-polls from this thread and
+    # starves the controller's and the bus's threads in this process (tests/sim/test_bus.py)
+    port, packet = WaitingPort(path), sdk.PacketHandler(1.0)
     assert port.openPort() and port.setBaudRate(BAUD)
     return port, packet
 
