@@ -27,10 +27,11 @@ buys: the physics runs 2× faster per simulated second, and 20 iterations instea
 standing robot's step 1.8× cheaper at no loss in these tests (10 iterations let a standing
 robot tip over). The tasks that start lying ask for 1.25 ms instead (``Task.physics_dt``): there
 5 ms charged 2.3–2.6× the reference's fall penalty, 1.25 ms 15–21 % more (the reference is not
-converged for a torso grazing the floor: 0.3125 ms charges less again). Bullet's sequential-impulse solver at 50
-iterations lets the robot sag and fall (it agrees only below ≈ 0.5 ms). Self-collision stays on for every pair of links that are
-not parent and child (SPEC §3): switching it off entirely changed the step's cost by less than
-the run-to-run noise (±10 %), so there was nothing to gain from a pair list.
+converged for a torso grazing the floor: 0.3125 ms charges less again). Bullet's
+sequential-impulse solver at 50 iterations lets the robot sag and fall (it agrees only below
+≈ 0.5 ms). Self-collision stays on for every pair of links that are not parent and child
+(SPEC §3): switching it off entirely changed the step's cost by less than the run-to-run
+noise (±10 %), so there was nothing to gain from a pair list.
 """
 from __future__ import annotations
 
