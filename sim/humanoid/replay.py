@@ -46,7 +46,7 @@ import numpy as np
 from onboard.cliargs import EXIT_BAD_INPUT, EXIT_FAULT, whole
 from onboard.formats import FormatError, read_log
 from sim.conditions import CONDITIONS, CONTROL_PERIOD
-from sim.humanoid.tasks import TASKS
+from sim.humanoid.tasks import TASKS, TERMS
 
 # pybullet (and so sim.humanoid.env, world) is imported where it is used: `sim --help` builds
 # these parsers, and importing pybullet prints a banner and costs a client library load.
@@ -67,7 +67,7 @@ _ENV_KEYS = ("env_config", "env")  # either names the EnvConfig
 _ACTION_FIELDS = ("x", "u", "d_n_x")
 
 _HELP_WIDTH = 79  # the descriptions are wrapped here: the raw formatter keeps the examples' lines
-REPLAY_HELP = "render a logged episode headless to a GIF, an MP4 or PNG frames (Fig. 9)"
+REPLAY_HELP = "render a logged episode headless to a GIF, an MP4 or PNG frames (Fig. 9); --terms: where its return went"
 VIEW_HELP = "show the humanoid, or a logged episode, in the PyBullet GUI"
 
 
@@ -161,6 +161,10 @@ class Playback:
     drift: float  # max |x − logged x| at the start of the replayed actions
     drift_action: int | None  # the first action whose start state drifted past DRIFT_TOLERANCE
     end: str | None  # why the replayed episode ended ("time", "return"); None: it goes on
+    ret: float = 0.0  # the replayed return: Σ terms − fall_penalty
+    terms: dict[str, float] = field(default_factory=dict)  # each term of r (tasks.TERMS) integrated
+    fall_penalty: float = 0.0
+    falls: tuple[tuple[float, tuple[str, ...]], ...] = ()  # (start time, links) of each action charged
 
 
 class _FrameClock:
@@ -197,6 +201,7 @@ def play(env, space, actions: list[dict[str, Any]], viewer: Viewer, fps: float) 
     viewer.start(env.world)
     clock = _FrameClock(env, viewer, fps)
     drift, drift_action, end, replayed = 0.0, None, None, 0
+    terms, fall_penalty, falls = dict.fromkeys(TERMS, 0.0), 0.0, []
     for record in actions:
         if end is not None:
             break
@@ -209,11 +214,34 @@ def play(env, space, actions: list[dict[str, Any]], viewer: Viewer, fps: float) 
             drift_action = replayed
         drift = max(drift, gap)
         motion = space.motion(np.asarray(record["u"], dtype=np.float64), x, float(record["d_n_x"]))
+        started = env.t
         _, x, _, info = env.run(_Filmed(motion, clock))
+        for name, value in info.terms.items():
+            terms[name] += value
+        fall_penalty += info.fall_penalty
+        falls.extend((started, links) for links in info.falls)
         end = info.end
         replayed += 1
     clock()  # the state the last action ended in
-    return Playback(clock.frames, env.t, replayed, drift, drift_action, end)
+    return Playback(clock.frames, env.t, replayed, drift, drift_action, end, env.episode_return, terms, fall_penalty,
+                    tuple(falls))
+
+
+def terms_lines(result: Playback, task, episode: Any, listed_falls: int = 6) -> list[str]:
+    """The replayed return split into the task's terms of r (those it weights) and its falls:
+    how many actions each fall penalty was charged in, and when the first of them started."""
+    ended = {"time": "the time limit", "return": "the return floor", None: "not yet"}[result.end]
+    lines = [f"episode {episode}: return {result.ret:.3f} over {result.seconds:.2f} s ({result.actions} actions; "
+             f"ended: {ended})"]
+    weights = task.weights()
+    lines += [f"  {name.replace('_', ' '):<10} {result.terms[name]:+10.4f}" for name in TERMS if weights[name]]
+    lines.append(f"  {'falls':<10} {-result.fall_penalty:+10.4f}")
+    for fall in task.falls:
+        starts = [t for t, links in result.falls if links == fall.links]
+        when = ", ".join(f"{t:.2f}" for t in starts[:listed_falls]) + (" ..." if len(starts) > listed_falls else "")
+        lines.append(f"    {'/'.join(fall.links)} ({fall.penalty:g} each): {len(starts)} of {result.actions} "
+                     f"actions" + (f", starting at {when} s" if starts else ""))
+    return lines
 
 
 # ------------------------------------------------------------------------------------ pictures
@@ -507,12 +535,16 @@ def add_replay_arguments(parser: argparse.ArgumentParser) -> None:
     parser.epilog = textwrap.fill(
         "--out decides the format: NAME.gif (Pillow), NAME.mp4 (needs an ffmpeg on PATH) or a folder of numbered "
         "PNGs (frame_00000.png ...; old frame_*.png in it are replaced). --strip writes one PNG of evenly spaced "
-        "frames side by side with the time under each; give --out, --strip or both.", _HELP_WIDTH) + (
+        "frames side by side with the time under each. --terms prints the humanoid episode's return split into "
+        "its task's terms of r (Sect. 7.1.3: move, rotation, turn, planar, step cost) and its fall penalties, with "
+        "the actions charged and when they started; it needs no --out. Give --out, --strip, --terms or several.",
+        _HELP_WIDTH) + (
         "\n\nexamples:\n"
         "  sim replay logs/humanoid-5dof-grid-crawl-dcob-seed0-20250101T120000Z.msgpack --out motion.gif\n"
         "  sim replay LOG --episode 0 --out first.gif           # the first episode, before learning\n"
         "  sim replay LOG --out frames/ --fps 50 --size 640x480\n"
         "  sim replay LOG --strip strip.png --strip-frames 6   # one picture, as Fig. 9\n"
+        "  sim replay LOG --episode 990 --terms                # where the return went: terms and falls\n"
         "  sim replay logs/king-spider-dcob-seed0-eval-20250101T120000Z.msgpack --out crawl.mp4 --strip crawl.png")
     parser.formatter_class = argparse.RawDescriptionHelpFormatter
     parser.add_argument("log", help="a run log of `sim run`/`sim eval`, or of `onboard run`/`onboard eval` on the "
@@ -528,6 +560,8 @@ def add_replay_arguments(parser: argparse.ArgumentParser) -> None:
                              f"{BIOLOID_FPS:g}, one per control tick, is also its most)")
     parser.add_argument("--size", type=_size, default=(320, 240), metavar="WxH",
                         help="image size in pixels (default: 320x240)")
+    parser.add_argument("--terms", action="store_true",
+                        help="print the return split into the task's reward terms and falls (humanoid logs)")
     parser.add_argument("--quiet", action="store_true",
                         help="no progress bar (it is drawn only on a terminal anyway)")
     parser.set_defaults(func=cmd_replay)
@@ -573,6 +607,8 @@ def _replay_humanoid(args: argparse.Namespace) -> tuple[str, Recording]:
             bar.close()
             recording.close()
     _report_playback("sim replay", logged, result)
+    if args.terms:
+        print("\n".join(terms_lines(result, env.task, logged.episode)))
     return (f"{result.frames} frames of episode {logged.episode} ({result.actions} actions, {result.seconds:.2f} s) "
             f"at {fps:g} fps, {args.size[0]}x{args.size[1]}; max |x - logged x| {result.drift:.3g}"), recording
 
@@ -616,18 +652,25 @@ def _is_onboard_log(path: str) -> bool:
 def cmd_replay(args: argparse.Namespace) -> int:
     from sim.bioloid.replay import BioloidReplayError
 
-    if not (args.out or args.strip):
-        print("sim replay: give --out (a .gif, an .mp4 or a folder), --strip (a .png) or both", file=sys.stderr)
+    if not (args.out or args.strip or args.terms):
+        print("sim replay: give --out (a .gif, an .mp4 or a folder), --strip (a .png), --terms or several",
+              file=sys.stderr)
+        return EXIT_BAD_INPUT
+    onboard_log = _is_onboard_log(args.log)
+    if onboard_log and args.terms:
+        print(f"sim replay: --terms splits a humanoid's reward into its terms; {args.log} is a Bioloid log, whose "
+              "reward is the IR sensor's alone: leave --terms out", file=sys.stderr)
         return EXIT_BAD_INPUT
     try:
-        summary, recording = (_replay_bioloid if _is_onboard_log(args.log) else _replay_humanoid)(args)
+        summary, recording = (_replay_bioloid if onboard_log else _replay_humanoid)(args)
     except (ReplayError, BioloidReplayError, FormatError) as exc:
         print(f"sim replay: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT
     except OSError as exc:
         print(f"sim replay: cannot write {args.out or args.strip}: {exc.strerror or exc}", file=sys.stderr)
         return EXIT_BAD_INPUT
-    print(f"{args.out or args.strip}: {summary}")
+    if args.out or args.strip:
+        print(f"{args.out or args.strip}: {summary}")
     if recording.strip is not None:
         times = ", ".join(f"{t:.1f}" for t, _ in recording.strip.frames)
         print(f"{args.strip}: {len(recording.strip.frames)} frames side by side, at {times} s")

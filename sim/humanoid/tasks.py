@@ -54,6 +54,11 @@ class Task:
                 -self.planar_cost * math.hypot(v[0], v[1]),
                 -self.torque_cost * torque_norm)
 
+    def weights(self) -> dict[str, float]:
+        """The weight of each term of TERMS in r; 0 for the terms the task leaves out."""
+        return {"move": abs(self.forward) + abs(self.heading), "rotation": self.rotation_cost, "turn": self.turn,
+                "planar": self.planar_cost, "step_cost": self.torque_cost}
+
 
 TASKS: dict[str, Task] = {
     # eq. 9–11: r_fd = 4 when the body or the head touches

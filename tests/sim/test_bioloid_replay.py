@@ -120,6 +120,14 @@ def test_strip_of_a_bioloid_episode(log_path, tmp_path, capsys):
     assert times[0] == 0.0 and times[-1] == pytest.approx(shown, abs=0.051)
 
 
+def test_terms_are_refused_for_a_bioloid_log(log_path, capsys):
+    """Its reward is the IR sensor's, with no terms to split: one line, exit 2."""
+    assert run_replay([str(log_path), "--terms"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("sim replay: --terms splits a humanoid's reward") and err.endswith("leave --terms out")
+    assert "\n" not in err
+
+
 def test_a_log_without_goal_positions_is_refused(log_path, tmp_path, capsys):
     def drop_goals(record):
         record.pop("goals", None)

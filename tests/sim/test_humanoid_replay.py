@@ -241,10 +241,69 @@ def test_replay_arguments_are_checked(argv, capsys):
     assert exc.value.code == 2
 
 
-def test_replay_needs_an_out_or_a_strip(log_path, capsys):
+def test_replay_needs_an_out_a_strip_or_terms(log_path, capsys):
     assert run_replay([str(log_path)]) == 2
-    assert capsys.readouterr().err.strip() == ("sim replay: give --out (a .gif, an .mp4 or a folder), --strip (a .png) "
-                                               "or both")
+    assert capsys.readouterr().err.strip() == ("sim replay: give --out (a .gif, an .mp4 or a folder), --strip (a .png), "
+                                               "--terms or several")
+
+
+# ------------------------------------------------------------------------------------- --terms
+def learnt_episode(folder: Path, condition: str, task: str, seed: int, seconds: float) -> tuple[Path, dict, list]:
+    """A one-episode `sim run` log with every action recorded; its episode and action records."""
+    from sim.experiment import RunConfig
+    from sim.humanoid import runner
+
+    config = RunConfig(condition, task, "dcob", seed=seed, episodes=1, max_episode_seconds=seconds,
+                       action_records="all", checkpoint_every=1)
+    path = runner.execute(config, folder).path
+    records = read_log(path).records
+    return path, next(r for r in records if r["type"] == "episode"), [r for r in records if r["type"] == "action"]
+
+
+def terms_printed(out: str) -> tuple[list[str], dict[str, float], list[str]]:
+    """The header line, the terms (name: value) and the fall lines that --terms printed."""
+    lines = out.splitlines()
+    terms = {}
+    for line in lines[1:]:
+        if line.startswith("  ") and not line.startswith("    "):
+            name, value = line.strip().rsplit(" ", 1)
+            terms[name.strip()] = float(value)
+    return lines[0], terms, [line.strip() for line in lines if line.startswith("    ")]
+
+
+def test_terms_split_the_logged_return_and_date_the_falls(tmp_path, capsys):
+    """3-DoF-Grid standing crawl, seed 3: the robot falls within 2 s. The terms add up to the
+    return the learning run logged, and every fall is dated at the start of a logged action."""
+    path, episode, actions = learnt_episode(tmp_path, CONDITION, "crawl", seed=3, seconds=2.0)
+    assert run_replay([str(path), "--terms"]) == 0
+    captured = capsys.readouterr()
+    assert captured.err == "" and not list(tmp_path.glob("*.png"))  # no pictures asked, none made
+    header, terms, falls = terms_printed(captured.out)
+    assert header.startswith(f"episode 0: return {episode['ret']:.3f} over {episode['duration']:.2f} s "
+                             f"({len(actions)} actions; ended: the return floor)")
+    assert list(terms) == ["move", "step cost", "falls"]  # eq. 9-11: no rotation, turn or planar term
+    assert sum(terms.values()) == pytest.approx(episode["ret"], abs=3e-4)
+    assert terms["falls"] < 0 and terms["move"] > 0
+    (fall,) = falls
+    count = int(fall.split(": ")[1].split(" of ")[0])
+    assert fall.startswith("torso/head (4 each): ") and count * 4.0 == pytest.approx(-terms["falls"])
+    starts = [float(t) for t in fall.split("starting at ")[1].rstrip(" .s").split(", ")]
+    logged_starts = [round(r["t"], 2) for r in actions]
+    assert len(starts) == min(count, 6) and all(t in logged_starts for t in starts)
+    assert fall.endswith(" ... s") == (count > 6)
+
+
+def test_terms_of_the_lying_turn_name_its_own_penalties(tmp_path, capsys):
+    """The turning task (eq. 15-17) weighs turn, planar motion and the step cost, and charges the
+    torso and the head apart."""
+    path, episode, actions = learnt_episode(tmp_path, "4dof-grid", "turn", seed=0, seconds=1.0)
+    assert run_replay([str(path), "--terms"]) == 0
+    header, terms, falls = terms_printed(capsys.readouterr().out)
+    assert list(terms) == ["turn", "planar", "step cost", "falls"]
+    assert sum(terms.values()) == pytest.approx(episode["ret"], abs=3e-4)
+    assert terms["planar"] <= 0
+    assert [f.split(":")[0] for f in falls] == ["torso (4 each)", "head (0.1 each)"]
+    assert f"({len(actions)} actions; ended: the time limit)" in header
 
 
 def test_strip_of_evenly_spaced_frames_with_their_times(log_path, tmp_path, capsys):
