@@ -322,6 +322,23 @@ class GreedyPolicy:
         return self.core.decide(state, 0.0, 0.0)
 
 
+class BoltzmannPolicy(GreedyPolicy):
+    """A learner's Boltzmann policy at a fixed τ > 0, for evaluation: the selection learning
+    uses (eq. 6; π(a) ∝ exp((Q_a − max Q)/τ)) with θ and the wires frozen, drawing from its
+    own generator seeded with ``seed``, so an evaluation repeats exactly. It shows what a
+    learner does at a temperature its schedule passed or has not reached yet."""
+
+    def __init__(self, learner: Agent, tau: float, seed: int = 0) -> None:
+        if not (math.isfinite(tau) and tau > 0):
+            raise AgentInputError(f"tau {tau}: a Boltzmann policy needs a finite tau > 0 (tau = 0 is the greedy policy)")
+        super().__init__(learner)
+        self.tau = tau
+        self.rng = np.random.Generator(np.random.PCG64(seed))
+
+    def _select(self, state: np.ndarray) -> int:
+        return self.core.decide(state, self.tau, self.rng.random())
+
+
 def _chosen_decision(core, space: ActionSpace, index: int, state: np.ndarray) -> Decision:
     _, u, d_n_x = core.chosen()
     return Decision(index, u, space.motion(u, state, d_n_x))

@@ -116,10 +116,12 @@ def check_fits(learnt: Learnt, *, body: str, state_names: Sequence[str], what: s
                           "BF-set option (the agent brings its own) or pass an agent of that BF set")
 
 
-def evaluation_header(learnt: Learnt, episodes: int) -> dict[str, Any]:
+GREEDY = "greedy: tau = 0, ties to the lowest action index, no update"
+
+
+def evaluation_header(learnt: Learnt, episodes: int, policy: str = GREEDY) -> dict[str, Any]:
     """The ``evaluation`` field of an evaluation log's header; ``offline`` keeps such logs apart."""
-    return {**learnt.provenance(), "policy": "greedy: tau = 0, ties to the lowest action index, no update",
-            "episodes": episodes}
+    return {**learnt.provenance(), "policy": policy, "episodes": episodes}
 
 
 def summarize(records: Sequence[dict], goal_end: str | None = None) -> dict[str, Any]:

@@ -282,21 +282,30 @@ def build_parser() -> argparse.ArgumentParser:
 
     from sim.humanoid import replay  # argument definitions only: no PyBullet until a command runs
     evaluation = sub.add_parser(
-        "eval", help="run a humanoid run's learnt motion again, greedily and without learning",
+        "eval", help="run a humanoid run's learnt motion again, greedily (or at a fixed --tau) and without learning",
         description="Load the learner of a `sim run` / `sim sweep` log's last checkpoint (or --episode N's) and run "
-                    "--episodes greedy episodes in the run's own environment (condition, task, episode length, "
+                    "--episodes episodes, greedy unless --tau is given, in the run's own environment (condition, task, episode length, "
                     "physics step): the action of highest Q at every decision (tau = 0; ties to the lowest action "
                     "index), no update. Writes <run name>-eval-<UTC time>.msgpack into --log-dir, its header naming "
                     "the source log, its SHA-256 and the checkpoint's episode, with every action recorded (for `sim "
                     "replay`); prints each episode's return, end reason and length, and the mean ± SD of the returns. "
-                    "The physics is deterministic: every greedy episode of one checkpoint is the same.",
+                    "The physics is deterministic: every greedy episode of one checkpoint is the same. With --tau T "
+                    "the learner acts as it learns, but at that fixed temperature and without an update: Boltzmann "
+                    "selection, pi(a) proportional to exp((Q_a - max Q)/T) (eq. 6), draws seeded by --seed; it shows "
+                    "what a learner does at a temperature its schedule passed or has not reached yet (the humanoid's "
+                    "tau falls from 5 to 0.09 over 1 000 episodes).",
         formatter_class=argparse.RawDescriptionHelpFormatter,
         epilog="examples:\n  sim eval logs/humanoid-5dof-grid-crawl-dcob-seed0-20260101T000000Z.msgpack\n"
-               "  sim eval logs/humanoid-5dof-grid-crawl-dcob-seed0-20260101T000000Z.msgpack --episode 500 --json")
+               "  sim eval logs/humanoid-5dof-grid-crawl-dcob-seed0-20260101T000000Z.msgpack --episode 500 --json\n"
+               "  sim eval LOG --episode 1000 --tau 0.3 --episodes 6 --seed 1     # Boltzmann at tau 0.3, Q frozen")
     evaluation.add_argument("log", help="a log of `sim run` or `sim sweep` with at least one checkpoint")
     evaluation.add_argument("--episode", type=whole(0), metavar="N",
                             help="the checkpoint after N learnt episodes (default: the log's last)")
-    evaluation.add_argument("--episodes", type=whole(1), default=5, metavar="K", help="greedy episodes to run (default: 5)")
+    evaluation.add_argument("--episodes", type=whole(1), default=5, metavar="K", help="episodes to run (default: 5)")
+    evaluation.add_argument("--tau", type=positive_number, metavar="T",
+                            help="act by Boltzmann selection at this fixed temperature instead of greedily")
+    evaluation.add_argument("--seed", type=whole(0), default=0,
+                            help="seed of the --tau policy's draws (default: 0); a greedy evaluation draws nothing")
     evaluation.add_argument("--max-episode-seconds", type=positive_number,
                             help="episode length in simulated seconds (default: the run's)")
     evaluation.add_argument("--log-dir", default="logs", help="where the evaluation log goes (default: logs/)")

@@ -69,7 +69,8 @@ def eval_command(args: argparse.Namespace) -> int:
 
     signal.signal(signal.SIGTERM, _interrupt)
     try:
-        outcome = evaluate(Path(args.log), args.episode, args.episodes, Path(args.log_dir), args.max_episode_seconds)
+        outcome = evaluate(Path(args.log), args.episode, args.episodes, Path(args.log_dir), args.max_episode_seconds,
+                           tau=args.tau or 0.0, seed=args.seed)
     except (RunError, LearntError, FormatError, ValueError) as exc:
         return _usage("sim eval", exc)
     except KeyboardInterrupt:
@@ -78,7 +79,8 @@ def eval_command(args: argparse.Namespace) -> int:
     if args.json:
         print(json.dumps({"log": str(outcome.log), "source": args.log, **outcome.summary}))
     else:
-        print(f"{outcome.log}: greedy episodes of {args.log}")
+        kind = f"Boltzmann episodes (tau {args.tau:g}, Q frozen, seed {args.seed})" if args.tau else "greedy episodes"
+        print(f"{outcome.log}: {kind} of {args.log}")
         print("\n".join(summary_lines(outcome.summary)))
     return EXIT_OK
 

@@ -20,7 +20,7 @@ import numpy as np
 import pytest
 
 from onboard import toy
-from onboard.agent import Agent, GreedyPolicy
+from onboard.agent import Agent, AgentInputError, BoltzmannPolicy, GreedyPolicy
 from onboard.cli import main
 from onboard.demo import run_toy_demo
 from onboard.formats import file_digest, pack, read_log, write_document
@@ -54,18 +54,6 @@ def toy_log(tmp_path_factory) -> Path:
     return log
 
 
-class _UniformPolicy(GreedyPolicy):
-    """A random policy: with θ = 0 every action has the same value, so any τ > 0 is uniform."""
-
-    def __init__(self, agent: Agent, seed: int) -> None:
-        super().__init__(agent)
-        assert not agent.core.theta.any()
-        self.rng = np.random.default_rng(seed)
-
-    def _select(self, state):
-        return self.core.decide(state, 1.0, self.rng.random())
-
-
 def test_an_evaluation_leaves_the_learner_bit_for_bit_as_it_was(toy_log):
     learnt = load_learnt(toy_log)
     before = _learner_bytes(learnt.agent)
@@ -82,8 +70,44 @@ def test_a_greedy_episode_repeats_exactly_and_beats_a_random_policy(toy_log):
     greedy = [toy.run_episode(GreedyPolicy(learnt.agent), toy.ToyMaze()) for _ in range(2)]
     assert greedy[0] == greedy[1] and greedy[0].reached
     fresh = Agent(learnt.agent.config, learnt.agent.bfset)
-    random_returns = [toy.run_episode(_UniformPolicy(fresh, seed), toy.ToyMaze()).ret for seed in range(20)]
+    assert not fresh.core.theta.any()  # every action has the same value: any τ > 0 is uniform
+    random_returns = [toy.run_episode(BoltzmannPolicy(fresh, 1.0, seed), toy.ToyMaze()).ret for seed in range(20)]
     assert greedy[0].ret >= np.mean(random_returns) + MARGIN, (greedy[0].ret, random_returns)
+
+
+def test_a_boltzmann_policy_draws_by_eq_6_and_leaves_the_learner_as_it_was(toy_log):
+    """At a fixed state the choices' frequencies follow π(a) ∝ exp((Q_a − max Q)/τ) (a χ² bound
+    far in the tail), the same seed repeats an episode, and θ, traces, RNG and schedules stay."""
+    learnt = load_learnt(toy_log)
+    agent, tau, x = learnt.agent, 0.5, [0.2, 0.2]
+    before = _learner_bytes(agent)
+    agent.core.observe(np.asarray(x))
+    q = agent.core.decision.values.copy()
+    expected = np.exp((q - q.max()) / tau)
+    expected /= expected.sum()
+    assert 0.1 < expected.max() < 0.9  # neither greedy nor uniform: a test of the weights
+    policy, n = BoltzmannPolicy(agent, tau, seed=4), 6000
+    picks = []
+    for _ in range(n):
+        picks.append(policy.begin_episode(x).index)
+        policy.abort_episode()
+    counts = np.bincount(picks, minlength=q.size)
+    big = n * expected >= 5
+    observed = np.append(counts[big], counts[~big].sum())
+    wanted = np.append(n * expected[big], n * expected[~big].sum())
+    keep = wanted > 0
+    chi2 = float((((observed - wanted) ** 2)[keep] / wanted[keep]).sum())
+    df = int(keep.sum()) - 1
+    assert chi2 < df + 6 * np.sqrt(2 * df), (chi2, df)
+    runs = [toy.run_episode(BoltzmannPolicy(agent, tau, seed=7), toy.ToyMaze()) for _ in range(2)]
+    assert runs[0] == runs[1]
+    assert _learner_bytes(agent) == before
+
+
+@pytest.mark.parametrize("tau", [0.0, -1.0, float("inf"), float("nan")])
+def test_a_boltzmann_policy_needs_a_finite_positive_tau(toy_log, tau):
+    with pytest.raises(AgentInputError, match="finite tau > 0"):
+        BoltzmannPolicy(load_learnt(toy_log).agent, tau)
 
 
 def test_ties_go_to_the_lowest_action_index(toy_log):

@@ -62,6 +62,23 @@ def test_sim_eval_logs_greedy_episodes_that_repeat_exactly(run_log, tmp_path, ca
     assert first["sd_return"] == 0.0 and first["mean_return"] == returns[0]
 
 
+def test_sim_eval_at_a_fixed_tau_repeats_with_its_seed(run_log, tmp_path, capsys):
+    """--tau: Boltzmann episodes, logged with their τ; the same --seed gives the same actions,
+    another seed other ones (5-DoF-Grid DCOB has 729 actions to draw from)."""
+    digest = file_digest(run_log)
+    runs = [_eval(capsys, str(run_log), "--episodes", "2", "--tau", "0.5", "--seed", seed, "--log-dir", str(tmp_path))
+            for seed in ("3", "3", "4")]
+    assert _actions(runs[0]["log"]) == _actions(runs[1]["log"]) != _actions(runs[2]["log"])
+    contents = read_log(runs[0]["log"])
+    assert contents.header["evaluation"]["policy"] == "boltzmann: tau = 0.5 fixed, draws seeded with 3, no update"
+    assert all(r["tau"] == 0.5 and r["alpha"] == 0 for r in contents.records if r["type"] == "episode")
+    assert file_digest(run_log) == digest
+    with pytest.raises(SystemExit) as refused:
+        main(["eval", str(run_log), "--tau", "0"])
+    assert refused.value.code == 2
+    assert "argument --tau: must be a finite number > 0" in capsys.readouterr().err
+
+
 def test_an_earlier_checkpoint_and_the_text_table(run_log, tmp_path, capsys):
     assert main(["eval", str(run_log), "--episode", "2", "--episodes", "1", "--log-dir", str(tmp_path)]) == 0
     out = capsys.readouterr().out
