@@ -105,7 +105,7 @@ def _run_options(parser: argparse.ArgumentParser, defaults: dict[str, str]) -> N
                              "smaller for quick checks)")
     parser.add_argument("--physics-dt", type=positive_number,
                         help="physics step in s; must divide the 5 ms control period (default: the task's step, "
-                             "5 ms; 1.25 ms for crawl-4dof and turn, which start lying)")
+                             "5 ms; 1.25 ms for crawl-4dof)")
     parser.add_argument("--action-records", metavar="WHICH",
                         help="episodes whose actions are logged: all, none, every-K, last-N, or a comma list "
                              f"(default: {defaults['action_records']}: the learning's progress and the acquired "

@@ -28,7 +28,7 @@ from sim.conditions import CONTROL_PERIOD, Condition, condition as find_conditio
 from sim.humanoid import model
 from sim.humanoid.control import ServoConfig
 from sim.humanoid.dof import dof_map
-from sim.humanoid.tasks import TERMS, Task, default_task, task as find_task
+from sim.humanoid.tasks import TERMS, FallPenalty, Task, default_task, task as find_task
 from sim.humanoid.touch import TouchConfig, TouchFilter
 from sim.humanoid.world import HumanoidWorld, PhysicsConfig, link_index
 
@@ -77,14 +77,24 @@ class ActionInfo:
     t: float = 0.0
 
 
+def env_from_config(config: dict[str, Any], visual: bool = True, **task_changes: Any) -> "HumanoidEnv":
+    """The environment an ``EnvConfig.to_dict()`` describes (a run log's ``env``), with
+    ``task_changes`` (e.g. ``max_time``) applied to its task. KeyError, TypeError or
+    ValueError for a dict this code does not read."""
+    falls = tuple(FallPenalty(tuple(f["links"]), f["penalty"]) for f in config["task"]["falls"])
+    task = Task(**{**config["task"], "falls": falls, **task_changes})
+    return HumanoidEnv(config["condition"], task, physics=PhysicsConfig(**config["physics"]),
+                       servo=ServoConfig(**config["servo"]), touch=TouchConfig(**config["touch"]), visual=visual)
+
+
 class HumanoidEnv:
     def __init__(self, condition: str | Condition, task: str | Task | None = None, *,
                  physics_dt: float | None = None, physics: PhysicsConfig | None = None,
                  servo: ServoConfig = ServoConfig(), touch: TouchConfig = TouchConfig(), visual: bool = True) -> None:
         cond = find_condition(condition) if isinstance(condition, str) else condition
         self.task: Task = find_task(task or default_task(cond.n_dof)) if not isinstance(task, Task) else task
-        if physics is None:  # the world's settings at the task's own step
-            physics = PhysicsConfig() if self.task.physics_dt is None else PhysicsConfig(dt=self.task.physics_dt)
+        if physics is None:  # the world's settings, with the task's own step and floor friction
+            physics = PhysicsConfig(**self.task.physics_overrides())
         if physics_dt is not None:
             physics = dataclasses.replace(physics, dt=physics_dt)
         self.config = EnvConfig(cond.name, self.task, physics, servo, touch)

@@ -5,8 +5,8 @@
 
 The learner of the log's last checkpoint (or ``episode``'s) acts as
 :class:`~onboard.agent.GreedyPolicy` (τ = 0, ties to the lowest index, no update) in the
-environment the run learnt in (its condition, task, episode length and physics step, from the
-log). The physics is deterministic, so every greedy episode of one checkpoint is the same
+environment the run learnt in, rebuilt from the log's ``env`` (condition, task, episode length,
+physics step and floor, servos, touch filter), so a log evaluates alike under later code. The physics is deterministic, so every greedy episode of one checkpoint is the same
 episode. With ``tau`` > 0 it acts as :class:`~onboard.agent.BoltzmannPolicy` instead: the
 selection of learning at that fixed τ, Q frozen, its draws seeded with ``seed``. The new log, ``<run name>-eval-<UTC time>.msgpack`` beside the others, has the header
 of a ``sim run`` log plus ``evaluation`` {source, source_sha256, episode, policy, episodes} and
@@ -26,7 +26,8 @@ from onboard.learnt import GREEDY, check_fits, evaluation_header, load_learnt, s
 from onboard.runlog import open_run_log
 from sim.conditions import condition as find_condition, state_names
 from sim.experiment import RunError
-from sim.humanoid.runner import logged_episode, logged_versions, make_env, read_run
+from sim.humanoid.env import env_from_config
+from sim.humanoid.runner import logged_episode, logged_versions, read_run
 
 
 @dataclass(frozen=True)
@@ -51,7 +52,13 @@ def evaluate(path: Path, episode: int | None = None, episodes: int = 5, log_dir:
     n_dof = find_condition(config.condition).n_dof
     check_fits(learnt, body=config.condition, state_names=state_names(n_dof), what=f"the humanoid's {config.condition}",
                method=config.method, bfset_digest=logged.header.get("bfset_digest"))
-    with make_env(config) as env:
+    changes = {} if max_episode_seconds is None else {"max_time": max_episode_seconds}
+    try:  # the run's own world, as logged
+        env = env_from_config(logged.header["env"], visual=False, **changes)
+    except (KeyError, TypeError, ValueError) as exc:
+        raise RunError(f"{path}: its header's env does not describe an environment of this version ({exc!r}); "
+                       "evaluate it with the package versions of its header") from None
+    with env:
         log = open_run_log(Path(log_dir), f"{config.name}-eval", learnt.agent, condition=config.condition,
                            task=config.task, run=dataclasses.asdict(config), env=env.config.to_dict(),
                            episodes=episodes, packages=logged_versions(),

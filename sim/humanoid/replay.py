@@ -126,18 +126,10 @@ def rebuild(header: dict[str, Any]):
     from onboard.actions import build_action_space
     from onboard.agent import AgentConfig
     from onboard.bfset import BFSet
-    from sim.humanoid.control import ServoConfig
-    from sim.humanoid.env import HumanoidEnv
-    from sim.humanoid.tasks import FallPenalty, Task
-    from sim.humanoid.touch import TouchConfig
-    from sim.humanoid.world import PhysicsConfig
+    from sim.humanoid.env import env_from_config
 
     try:
-        cfg = next(header[k] for k in _ENV_KEYS if k in header)
-        falls = tuple(FallPenalty(tuple(f["links"]), f["penalty"]) for f in cfg["task"]["falls"])
-        task = dict(cfg["task"], falls=falls)
-        env = HumanoidEnv(cfg["condition"], Task(**task), physics=PhysicsConfig(**cfg["physics"]),
-                          servo=ServoConfig(**cfg["servo"]), touch=TouchConfig(**cfg["touch"]))
+        env = env_from_config(next(header[k] for k in _ENV_KEYS if k in header))
         config = AgentConfig.from_dict(header["agent_config"])
         space = build_action_space(config.actions, BFSet.from_payload(header["bfset"], "the log's BF set"))
     except (KeyError, TypeError, ValueError) as exc:

@@ -12,10 +12,17 @@ import math
 from dataclasses import dataclass
 
 TERMS = ("move", "rotation", "turn", "planar", "step_cost")  # the integrated terms, in rate() order
-# The tasks that start lying keep the torso 3.5 cm above the floor, and at the world's 5 ms step
-# its floor contacts last longer: random rollouts were charged 2.3-2.6x the fall penalty of the
-# 0.625 ms reference (2.5 ms: 1.5x; 1.25 ms: 1.15-1.2x; tests/sim/test_humanoid_env.py holds it).
-LYING_PHYSICS_DT = 0.00125
+# The tasks that start lying have their own floor. SkyAI's friction is infinite; on the world's
+# 2.0 a limb that pushes against the floor slides, and lying that decides the outcome: the greedy
+# DCOB policy of the 4-DoF crawl sank its torso onto the floor and stayed, and its runs fell from
+# -7 to -39 in their last 100 episodes. At 10 nothing slides (lying rollouts return bit for bit
+# what they return at 10 000), and those runs do not fall (notebooks/data/fig8/README.md).
+LYING_FLOOR_FRICTION = 10.0
+# On that floor the 4-DoF crawl needs a finer step than the world's 5 ms: over 96 random 5 s
+# rollouts its returns were 1.8 below the 0.625 ms reference's at 5 ms (2.5 ms: 1.7) and 1.0 at
+# 1.25 ms, and half of the rollouts within 2.2 (1.5) and 0.7 of it. The turn is as close at 5 ms
+# (+0.2, half within 0.35) as at 1.25 ms; tests/sim/test_humanoid_env.py holds both.
+CRAWL_4DOF_PHYSICS_DT = 0.00125
 
 
 @dataclass(frozen=True)
@@ -44,6 +51,12 @@ class Task:
     max_time: float = 20.0  # s: the episode ends when t reaches it
     min_return: float = -40.0  # or when the return drops below this
     physics_dt: float | None = None  # s: the physics step this task needs (None: the world's default)
+    floor_friction: float | None = None  # the floor friction this task needs (None: the world's default)
+
+    def physics_overrides(self) -> dict[str, float]:
+        """The PhysicsConfig fields this task sets (``dt``, ``floor_friction``)."""
+        wanted = {"dt": self.physics_dt, "floor_friction": self.floor_friction}
+        return {k: v for k, v in wanted.items() if v is not None}
 
     def rate(self, v: tuple[float, float, float], w: tuple[float, float, float], ez: tuple[float, float],
              torque_norm: float) -> tuple[float, ...]:
@@ -65,10 +78,12 @@ TASKS: dict[str, Task] = {
     "crawl": Task("crawl", "standing", forward=50.0, falls=(FallPenalty(("torso", "head"), 4.0),)),
     # eq. 12–14, for the 4-DoF configuration
     "crawl-4dof": Task("crawl-4dof", "lying", heading=50.0, rotation_cost=5.0,
-                       falls=(FallPenalty(("torso", "head"), 4.0),), physics_dt=LYING_PHYSICS_DT),
+                       falls=(FallPenalty(("torso", "head"), 4.0),), physics_dt=CRAWL_4DOF_PHYSICS_DT,
+                       floor_friction=LYING_FLOOR_FRICTION),
     # eq. 15–17: r'_fd = 4 for the body, 0.1 for the head
     "turn": Task("turn", "lying", turn=2.5, planar_cost=0.5,
-                 falls=(FallPenalty(("torso",), 4.0), FallPenalty(("head",), 0.1)), physics_dt=LYING_PHYSICS_DT),
+                 falls=(FallPenalty(("torso",), 4.0), FallPenalty(("head",), 0.1)),
+                 floor_friction=LYING_FLOOR_FRICTION),
 }
 
 

@@ -25,9 +25,9 @@ rollouts are chaotic, so single random rollouts differ from the reference by sev
 return at 5 ms as at 2.5 ms, and faster motions track to 0.010 rad instead of 0.003. What it
 buys: the physics runs 2× faster per simulated second, and 20 iterations instead of 50 make a
 standing robot's step 1.8× cheaper at no loss in these tests (10 iterations let a standing
-robot tip over). The tasks that start lying ask for 1.25 ms instead (``Task.physics_dt``): there
-5 ms charged 2.3–2.6× the reference's fall penalty, 1.25 ms 15–21 % more (the reference is not
-converged for a torso grazing the floor: 0.3125 ms charges less again). Bullet's
+robot tip over). The tasks that start lying set their own floor friction, 10, at which nothing
+slides, and crawl-4dof its own step, 1.25 ms (``Task.floor_friction``, ``Task.physics_dt``;
+sim.humanoid.tasks says why). Bullet's
 sequential-impulse solver at 50 iterations lets the robot sag and fall (it agrees only below
 ≈ 0.5 ms). Self-collision stays on for every pair of links that are not parent and child
 (SPEC §3): switching it off entirely changed the step's cost by less than the run-to-run

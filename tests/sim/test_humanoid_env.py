@@ -9,10 +9,11 @@ Stated tolerances, against the fine reference (0.625 ms, 50 solver iterations):
   which start within FALL_TIME_TOLERANCE of the reference's (measured: at most 0.025 s), and
   as many falls within one (measured: 5–9 falls, the same count in 3 of 5);
 - over random-target rollouts the mean return does not depend on the step (the slow test);
-- the tasks that start lying (crawl-4dof, turn), at their own 1.25 ms step, are charged the
-  reference's fall penalty over 96 random 5 s rollouts within LYING_FALLS_TOLERANCE, and the
-  5 ms step is not (the slow test; measured: turn 220 against 191, crawl-4dof 272 against 224;
-  turn at 0.3125 ms: 150, so the reference itself is not converged for these grazing contacts).
+- the tasks that start lying (crawl-4dof at its 1.25 ms step, turn at 5 ms, both on their
+  floor of friction 10), over 96 random 5 s rollouts: the mean paired return difference within
+  3 SE + 0.5, half of the rollouts within LYING_ROLLOUT_TOLERANCE, the fall penalty within
+  LYING_FALLS_TOLERANCE; crawl-4dof at 5 ms misses (the slow test; measured: crawl-4dof −1.00,
+  0.69, 84 against 72; at 5 ms −1.78, 2.17, 60; turn +0.22, 0.35, 56 against 72).
 """
 from __future__ import annotations
 
@@ -31,7 +32,7 @@ from sim.humanoid import model
 from sim.humanoid.bench import learning_speed
 from sim.humanoid.env import HumanoidEnv
 from sim.humanoid.episode import make_agent, run_episode
-from sim.humanoid.tasks import LYING_PHYSICS_DT, TERMS, FallPenalty, task
+from sim.humanoid.tasks import CRAWL_4DOF_PHYSICS_DT, LYING_FLOOR_FRICTION, TERMS, FallPenalty, task
 from sim.humanoid import world as world_module
 from sim.humanoid.world import PhysicsConfig
 
@@ -380,10 +381,14 @@ def test_physics_step_must_divide_the_control_period():
         HumanoidEnv("5dof-grid", "crawl", physics_dt=1 / 240)
 
 
-def test_the_tasks_that_start_lying_step_at_their_own_physics_step():
-    for name, dt in (("crawl", 0.005), ("crawl-4dof", LYING_PHYSICS_DT), ("turn", LYING_PHYSICS_DT)):
+def test_the_tasks_that_start_lying_have_their_own_physics_step_and_floor():
+    standing = PhysicsConfig()
+    for name, dt, friction in (("crawl", standing.dt, standing.floor_friction),
+                               ("crawl-4dof", CRAWL_4DOF_PHYSICS_DT, LYING_FLOOR_FRICTION),
+                               ("turn", standing.dt, LYING_FLOOR_FRICTION)):
         with HumanoidEnv("4dof-grid" if name != "crawl" else "5dof-grid", name, visual=False) as env:
             assert env.config.physics.dt == dt and env.substeps == round(CONTROL_PERIOD / dt)
+            assert env.config.physics.floor_friction == friction
             assert env.config.to_dict()["physics"]["dt"] == dt  # into every run header
     with HumanoidEnv("4dof-grid", "turn", physics_dt=0.0025, visual=False) as env:
         assert env.config.physics.dt == 0.0025  # --physics-dt wins
@@ -391,25 +396,75 @@ def test_the_tasks_that_start_lying_step_at_their_own_physics_step():
         assert env.config.physics == FINE  # so does a whole PhysicsConfig (a replay's, from its log)
 
 
-LYING_FALLS_TOLERANCE = 0.3  # of the reference's penalty: halves of the 96 rollouts differ by up to 50 %
+def test_nothing_slides_on_the_lying_tasks_floor():
+    """SkyAI's floor friction is infinite. On the floor of the tasks that start lying, random
+    rollouts return bit for bit what they return at 1000x that friction: no contact ever reaches
+    its friction limit. On the standing world's floor (2.0) limbs pushing against it slide, and
+    the same rollouts return otherwise."""
+    for task_name in ("crawl-4dof", "turn"):
+        returns = {}
+        for friction in (PhysicsConfig().floor_friction, LYING_FLOOR_FRICTION, 1000 * LYING_FLOOR_FRICTION):
+            physics = PhysicsConfig(**{**task(task_name).physics_overrides(), "floor_friction": friction})
+            with HumanoidEnv("4dof-grid", task_name, physics=physics, visual=False) as env:
+                returns[friction] = [rollout_return(env, random_script("4dof-grid", seed, actions=60), 3.0)
+                                     for seed in range(3)]
+        assert returns[LYING_FLOOR_FRICTION] == returns[1000 * LYING_FLOOR_FRICTION], (task_name, returns)
+        slid = np.subtract(returns[PhysicsConfig().floor_friction], returns[LYING_FLOOR_FRICTION])
+        assert np.abs(slid).max() > 0.5, (task_name, returns)
 
 
-def lying_fall_penalty(task_name: str, physics: PhysicsConfig, seeds: range, seconds: float = 5.0) -> float:
-    """Fall penalty charged over random BFTrans rollouts of a task that starts lying."""
+def rollout_return(env: HumanoidEnv, script, seconds: float) -> float:
+    for _ in scripted_rollout(env, script, seconds):
+        pass
+    return env.episode_return
+
+
+LYING_ROLLOUTS = range(96)  # single rollouts are chaotic; only 6-7 of these 96 fall at all
+LYING_ROLLOUT_TOLERANCE = 1.0  # half of the rollouts' returns within this of the reference's (0.2 SD of crawl-4dof's)
+LYING_FALLS_TOLERANCE = 0.3  # of the reference's fall penalty: each falling rollout is 5-20 % of it
+
+
+def lying(physics: PhysicsConfig) -> PhysicsConfig:
+    """``physics`` on the floor of the tasks that start lying."""
+    return dataclasses.replace(physics, floor_friction=LYING_FLOOR_FRICTION)
+
+
+def lying_rollouts(task_name: str, physics: PhysicsConfig, seconds: float = 5.0) -> tuple[np.ndarray, float]:
+    """The returns of random BFTrans rollouts of a task that starts lying, and the fall penalty
+    charged over all of them."""
+    returns, penalty = [], 0.0
     with HumanoidEnv("4dof-grid", task_name, physics=physics, visual=False) as env:
-        return sum(info.fall_penalty for seed in seeds
-                   for _, _, info in scripted_rollout(env, random_script("4dof-grid", seed, actions=200), seconds))
+        for seed in LYING_ROLLOUTS:
+            for _, _, info in scripted_rollout(env, random_script("4dof-grid", seed, actions=200), seconds):
+                penalty += info.fall_penalty
+            returns.append(env.episode_return)
+    return np.array(returns), penalty
+
+
+def lying_step_misses(ours: tuple[np.ndarray, float], reference: tuple[np.ndarray, float]) -> list[str]:
+    """What rollouts at a step miss of the reference's: the mean of the paired return differences
+    within 3 SE + 0.5 (the standing crawl's test), half of them within LYING_ROLLOUT_TOLERANCE,
+    the fall penalty within LYING_FALLS_TOLERANCE."""
+    (returns, penalty), (ref_returns, ref_penalty) = ours, reference
+    diff = returns - ref_returns
+    misses = []
+    if abs(diff.mean()) >= 3 * diff.std(ddof=1) / math.sqrt(diff.size) + 0.5:
+        misses.append(f"mean return difference {diff.mean():+.2f}")
+    if np.median(np.abs(diff)) > LYING_ROLLOUT_TOLERANCE:
+        misses.append(f"median |return difference| {np.median(np.abs(diff)):.2f}")
+    if abs(penalty - ref_penalty) > LYING_FALLS_TOLERANCE * ref_penalty:
+        misses.append(f"fall penalty {penalty:g} against {ref_penalty:g}")
+    return misses
 
 
 @pytest.mark.slow
 @pytest.mark.parametrize("task_name", ["turn", "crawl-4dof"])
-def test_lying_falls_do_not_depend_on_the_step(task_name):
-    """Lying, the torso is 3.5 cm above the floor and grazes it often; single rollouts are chaotic,
-    so the penalty over many is compared. The world's 5 ms step must fail the same test."""
-    seeds = range(96)
-    reference = lying_fall_penalty(task_name, FINE, seeds)
-    assert reference >= 100  # these rollouts do fall
-    ours = lying_fall_penalty(task_name, PhysicsConfig(dt=LYING_PHYSICS_DT), seeds)
-    assert abs(ours - reference) <= LYING_FALLS_TOLERANCE * reference, (ours, reference)
-    coarse = lying_fall_penalty(task_name, PhysicsConfig(dt=0.005), seeds)
-    assert coarse > (1 + LYING_FALLS_TOLERANCE) * reference, (coarse, reference)
+def test_lying_rollouts_do_not_depend_on_the_step(task_name):
+    """At each lying task's own step, 96 random 5 s rollouts against the reference (0.625 ms, 50
+    iterations, the same floor). crawl-4dof needs its 1.25 ms: at the world's 5 ms it misses."""
+    reference = lying_rollouts(task_name, lying(FINE))
+    assert reference[1] >= 40  # these rollouts do fall
+    assert lying_step_misses(lying_rollouts(task_name, PhysicsConfig(**task(task_name).physics_overrides())),
+                             reference) == []
+    if task_name == "crawl-4dof":
+        assert lying_step_misses(lying_rollouts(task_name, lying(PhysicsConfig())), reference)

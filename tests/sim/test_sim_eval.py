@@ -79,6 +79,24 @@ def test_sim_eval_at_a_fixed_tau_repeats_with_its_seed(run_log, tmp_path, capsys
     assert "argument --tau: must be a finite number > 0" in capsys.readouterr().err
 
 
+def test_sim_eval_runs_in_the_world_its_log_names(run_log, tmp_path, capsys):
+    """The environment is rebuilt from the log's env, not from this code's defaults: a log whose
+    floor was another is evaluated on that floor (and returns otherwise), one whose env this
+    code cannot build is refused in one line."""
+    env = read_log(run_log).header["env"]
+    other = fixtures.rewrite_header(run_log, tmp_path / "floor.msgpack",
+                                    env={**env, "physics": {**env["physics"], "floor_friction": 0.3}})
+    as_run = _eval(capsys, str(run_log), "--episodes", "1", "--log-dir", str(tmp_path))
+    slippery = _eval(capsys, str(other), "--episodes", "1", "--log-dir", str(tmp_path))
+    assert read_log(slippery["log"]).header["env"]["physics"]["floor_friction"] == 0.3
+    assert read_log(as_run["log"]).header["env"] == env
+    assert slippery["mean_return"] != as_run["mean_return"]
+    broken = fixtures.rewrite_header(run_log, tmp_path / "broken.msgpack", env={**env, "physics": {"dt": "fast"}})
+    assert main(["eval", str(broken), "--log-dir", str(tmp_path)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "its header's env does not describe an environment of this version" in err and "\n" not in err
+
+
 def test_an_earlier_checkpoint_and_the_text_table(run_log, tmp_path, capsys):
     assert main(["eval", str(run_log), "--episode", "2", "--episodes", "1", "--log-dir", str(tmp_path)]) == 0
     out = capsys.readouterr().out
