@@ -31,6 +31,16 @@ class EpisodeResult:
     end: str  # "time" | "return"
 
 
+# Sect. 7.1.5 gives every humanoid condition the same schedules; SkyAI's turning task starts the
+# Boltzmann temperature at tau0 = 1 instead of 5 (SPEC §2), the rest as for crawling.
+TASK_QLAMBDA: dict[str, dict[str, float]] = {"turn": {"tau0": 1.0}}
+
+
+def task_qlambda(task_name: str) -> QLambdaConfig:
+    """The humanoid's Q(λ) parameters for learning ``task_name``."""
+    return QLambdaConfig.humanoid(**TASK_QLAMBDA.get(task_name, {}))
+
+
 def make_agent(condition: str | Condition, method: str = "dcob", seed: int = 0, bfset: BFSet | None = None,
                qlambda: QLambdaConfig = QLambdaConfig()) -> Agent:
     """An agent of the paper's humanoid setup (Sect. 7.1.4–7.1.5) on the condition's BF set."""

@@ -39,7 +39,7 @@ from onboard.runlog import open_run_log, package_versions
 from sim.conditions import condition as find_condition, state_names
 from sim.experiment import ActionRecords, RunConfig, RunError
 from sim.humanoid.env import HumanoidEnv
-from sim.humanoid.episode import make_agent, run_episode
+from sim.humanoid.episode import make_agent, run_episode, task_qlambda
 from sim.humanoid.tasks import task as find_task
 
 END_REASONS = {"time": "time-limit", "return": "return-floor"}  # the words of onboard run's logs
@@ -86,7 +86,7 @@ def make_env(config: RunConfig) -> HumanoidEnv:
 
 def _make_agent(config: RunConfig) -> Agent:
     try:
-        return make_agent(config.condition, config.method, config.seed)
+        return make_agent(config.condition, config.method, config.seed, qlambda=task_qlambda(config.task))
     except FileNotFoundError as exc:  # an allocated BF set not generated yet
         raise RunError(str(exc)) from None
 

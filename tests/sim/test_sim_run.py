@@ -285,3 +285,14 @@ def test_sim_run_draws_a_progress_bar_on_a_terminal_and_none_in_a_pipe(tmp_path)
     assert piped.returncode == 0 and piped.stderr == "", piped.stderr
     quiet, _, rc = _on_a_terminal(args + ["--log-dir", str(tmp_path / "quiet"), "--quiet"])
     assert rc == 0 and "episode" not in quiet, quiet
+
+
+@pytest.mark.parametrize("task_name, tau0", [("turn", 1.0), ("crawl-4dof", 5.0)])
+def test_the_turning_task_starts_its_temperature_at_1(tmp_path, task_name, tau0):
+    """SPEC §2: τ0 = 5 for the humanoid, 1 for turning (SkyAI); into the header and the episodes."""
+    config = RunConfig("4dof-grid", task_name, "dcob", seed=0, episodes=2, max_episode_seconds=0.1,
+                       action_records="none", checkpoint_every=2)
+    contents = read_log(execute(config, tmp_path).path)
+    assert contents.header["agent_config"]["qlambda"]["tau0"] == tau0
+    taus = [r["tau"] for r in contents.records if r["type"] == "episode"]
+    assert taus == pytest.approx([tau0, tau0 * np.exp(-0.004)])
