@@ -284,8 +284,8 @@ def build_parser() -> argparse.ArgumentParser:
     evaluation = sub.add_parser(
         "eval", help="run a humanoid run's learnt motion again, greedily (or at a fixed --tau) and without learning",
         description="Load the learner of a `sim run` / `sim sweep` log's last checkpoint (or --episode N's) and run "
-                    "--episodes episodes, greedy unless --tau is given, in the run's own environment (condition, task, episode length, "
-                    "physics step): the action of highest Q at every decision (tau = 0; ties to the lowest action "
+                    "--episodes episodes, greedy unless --tau is given, in the run's own environment (condition, task, "
+                    "episode length, physics step): the action of highest Q at every decision (tau = 0; ties to the lowest action "
                     "index), no update. Writes <run name>-eval-<UTC time>.msgpack into --log-dir, its header naming "
                     "the source log, its SHA-256 and the checkpoint's episode, with every action recorded (for `sim "
                     "replay`); prints each episode's return, end reason and length, and the mean ± SD of the returns. "

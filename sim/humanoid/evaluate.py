@@ -6,12 +6,14 @@
 The learner of the log's last checkpoint (or ``episode``'s) acts as
 :class:`~onboard.agent.GreedyPolicy` (τ = 0, ties to the lowest index, no update) in the
 environment the run learnt in, rebuilt from the log's ``env`` (condition, task, episode length,
-physics step and floor, servos, touch filter), so a log evaluates alike under later code. The physics is deterministic, so every greedy episode of one checkpoint is the same
-episode. With ``tau`` > 0 it acts as :class:`~onboard.agent.BoltzmannPolicy` instead: the
-selection of learning at that fixed τ, Q frozen, its draws seeded with ``seed``. The new log, ``<run name>-eval-<UTC time>.msgpack`` beside the others, has the header
-of a ``sim run`` log plus ``evaluation`` {source, source_sha256, episode, policy, episodes} and
-the action records of every episode (what ``sim replay`` renders); ``sim run`` and
-``sim sweep`` never take it for the run itself.
+physics step and floor, servos, touch filter), so a log evaluates alike under later code. The
+physics is deterministic, so every greedy episode of one checkpoint is the same episode. With
+``tau`` > 0 it acts as :class:`~onboard.agent.BoltzmannPolicy` instead: the selection of
+learning at that fixed τ, Q frozen, its draws seeded with ``seed``. The new log,
+``<run name>-eval-<UTC time>.msgpack`` beside the others, has the header of a ``sim run`` log
+plus ``evaluation`` {source, source_sha256, episode, policy, episodes} and the action records of
+every episode (what ``sim replay`` renders); ``sim run`` and ``sim sweep`` never take it for the
+run itself.
 """
 from __future__ import annotations
 

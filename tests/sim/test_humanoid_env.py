@@ -406,17 +406,11 @@ def test_nothing_slides_on_the_lying_tasks_floor():
         for friction in (PhysicsConfig().floor_friction, LYING_FLOOR_FRICTION, 1000 * LYING_FLOOR_FRICTION):
             physics = PhysicsConfig(**{**task(task_name).physics_overrides(), "floor_friction": friction})
             with HumanoidEnv("4dof-grid", task_name, physics=physics, visual=False) as env:
-                returns[friction] = [rollout_return(env, random_script("4dof-grid", seed, actions=60), 3.0)
+                returns[friction] = [scripted_return(env, random_script("4dof-grid", seed, actions=60), 3.0)
                                      for seed in range(3)]
         assert returns[LYING_FLOOR_FRICTION] == returns[1000 * LYING_FLOOR_FRICTION], (task_name, returns)
         slid = np.subtract(returns[PhysicsConfig().floor_friction], returns[LYING_FLOOR_FRICTION])
         assert np.abs(slid).max() > 0.5, (task_name, returns)
-
-
-def rollout_return(env: HumanoidEnv, script, seconds: float) -> float:
-    for _ in scripted_rollout(env, script, seconds):
-        pass
-    return env.episode_return
 
 
 LYING_ROLLOUTS = range(96)  # single rollouts are chaotic; only 6-7 of these 96 fall at all
