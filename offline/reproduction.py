@@ -21,7 +21,8 @@ bootstrap interval over runs (:func:`offline.stats.bootstrap_difference`); its v
 
 "Learns fastest" and "converges faster" use the first episode at which a method's low-passed
 (Figs. 12–13) mean over runs passes ``fraction`` of the way from the panel's start (the mean of
-every run's first ``last`` episodes) to the best method's final figure.
+every run's first ``last`` episodes) to the best method's final figure; a panel races only when
+every method has ``MIN_RUNS`` runs (:func:`enough_runs`).
 """
 from __future__ import annotations
 
@@ -152,7 +153,7 @@ def claims_table(panels: Mapping[str, Runs], claims: Sequence[Claim], last: int 
             runs = panels.get(name)
             diff, low, high = compare(runs, claim.a, claim.b, last, n_boot=n_boot) if runs else (np.nan,) * 3
             said = verdict(diff, low, high, at_least=claim.at_least)
-            if said != UNTESTED and min(_run_count(runs, m) for m in (claim.a, claim.b)) < MIN_RUNS:
+            if said != UNTESTED and not enough_runs(runs, (claim.a, claim.b)):
                 said = TOO_FEW
             elif said != UNTESTED and at_the_floor(runs, last):
                 said = AT_FLOOR
@@ -161,8 +162,12 @@ def claims_table(panels: Mapping[str, Runs], claims: Sequence[Claim], last: int 
     return pd.DataFrame(rows, columns=["claim", "panel", "comparison", "diff", "ci_low", "ci_high", "verdict"])
 
 
-def _run_count(runs: Runs, method: str) -> int:
-    return int((runs.runs["method"] == method).sum())
+def enough_runs(runs: Runs, methods: Iterable[str] | None = None) -> bool:
+    """Whether each of ``methods`` (default: every method of the panel) has ``MIN_RUNS`` runs or more,
+    so that a comparison or a race between them says more than one run's luck."""
+    counts = runs.runs["method"].value_counts()
+    methods = counts.index if methods is None else list(methods)
+    return all(counts.get(m, 0) >= MIN_RUNS for m in methods)
 
 
 def overall(verdicts: Iterable[str]) -> str:

@@ -13,7 +13,7 @@ import pandas as pd
 import pytest
 
 from offline import reproduction as rp
-from offline.logs import Runs
+from offline.logs import Runs, load_runs
 from sim.humanoid.protocol import FIG8
 
 _spec = importlib.util.spec_from_file_location("offline_fixtures", Path(__file__).with_name("fixtures.py"))
@@ -64,6 +64,17 @@ def test_compare_is_the_difference_of_the_final_means_with_an_interval():
     assert np.isnan(rp.compare(runs, "dcob", "grid5")[0])
     finals = rp.final_table({"p": runs})
     assert finals.set_index("method").loc["dcob", ["runs", "mean", "sd"]].tolist() == pytest.approx([3, 2.0, 1.0])
+
+
+def test_a_panel_races_and_compares_only_with_enough_runs_of_each_method():
+    """Two runs of a method are too few (rp.MIN_RUNS = 3), whatever the other method has."""
+    flat = [np.zeros(20)]
+    runs = synthetic({"dcob": flat * 3, "grid3": flat * 2})
+    assert rp.enough_runs(runs, ["dcob"]) and not rp.enough_runs(runs, ["dcob", "grid3"])
+    assert not rp.enough_runs(runs) and not rp.enough_runs(runs, ["grid5"])  # a method absent has no runs
+    assert rp.enough_runs(synthetic({"dcob": flat * 3, "grid3": flat * 4}))
+    claim = rp.Claim("C2", ("p",), "dcob", "grid3", at_least=True)
+    assert rp.claims_table({"p": runs}, [claim], n_boot=200)["verdict"].tolist() == [rp.TOO_FEW]
 
 
 def test_learning_speed_of_a_step_follows_the_low_pass_closed_form():
@@ -151,3 +162,7 @@ def test_reproduction_notebook_on_the_committed_data():
     committed = [p.folder for p in FIG8 if any((NOTEBOOK_DATA / p.folder).glob("*.msgpack"))]
     text = notebook_runner._outputs(notebook_runner._execute("reproduction.ipynb", {}))
     assert f"{len(committed)} of 8 panels have runs" in text
+    in_progress = [panel for panel in committed
+                   if not rp.enough_runs(load_runs(NOTEBOOK_DATA / panel, actions=False))]
+    if in_progress:  # a panel committed run by run does not race before it has the runs
+        assert f"no race yet (fewer than {rp.MIN_RUNS} runs of a method): {', '.join(in_progress)}" in text
