@@ -107,7 +107,9 @@ def learning_speed(runs: Runs, last: int = 10, time_constant: float = 10, fracti
                    ) -> tuple[float, dict[str, float]]:
     """The panel's pass mark and, per method, the first episode at which the low-passed mean
     over runs reaches it (NaN: never). Where no method's final beats the start, nothing was
-    learned and the mark is NaN."""
+    learned and the mark is NaN. The filter starts from the panel's start, as if the episode
+    before the first had returned it: started at the first episode (``low_pass``'s y_0 = x_0),
+    one lucky first episode would pass a mark that the turn's small returns put near the start."""
     start = runs.episodes.loc[runs.episodes["episode"] < last, "ret"].mean()
     best = per_run_finals(runs, last).groupby("method")["final"].mean().max()
     curves = return_curves(runs)
@@ -118,7 +120,8 @@ def learning_speed(runs: Runs, last: int = 10, time_constant: float = 10, fracti
     first = {}
     for method in methods:
         curve = curves[curves["method"] == method].sort_values("episode")
-        passed = np.flatnonzero(low_pass(curve["mean"].to_numpy(), time_constant) >= mark)
+        smoothed = low_pass(np.r_[start, curve["mean"].to_numpy()], time_constant)[1:]
+        passed = np.flatnonzero(smoothed >= mark)
         first[method] = float(curve["episode"].iloc[passed[0]]) if passed.size else np.nan
     return float(mark), first
 

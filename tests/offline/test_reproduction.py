@@ -90,6 +90,18 @@ def test_learning_speed_of_a_step_follows_the_low_pass_closed_form():
     assert np.isnan(mark) and np.isnan(first["dcob"])  # nothing learned: no mark
 
 
+def test_one_lucky_first_episode_does_not_pass_the_mark():
+    """Returns 2, then 0 to episode 19, then 1: start 0.2 (the first 10), mark 0.2 + 0.5·0.8 = 0.6.
+    The filter starts from the start: y_0 = 0.2 + 1.8/10 = 0.38 (not 2), y_19 = 0.38·0.9^19,
+    then y_n = 1 − (1 − y_19)·0.9^(n−19), which first reaches 0.6 at n = 28."""
+    runs = synthetic({"dcob": [np.r_[2.0, np.zeros(19), np.ones(30)]]})
+    mark, first = rp.learning_speed(runs, last=10, time_constant=10, fraction=0.5)
+    assert mark == pytest.approx(0.6)
+    y19 = 0.38 * 0.9 ** 19
+    n = 19 + int(np.ceil(np.log(0.4 / (1 - y19)) / np.log(0.9)))
+    assert n == 28 and first["dcob"] == n
+
+
 def test_paper_claims_of_a_panel():
     seven = rp.paper_claims("7dof-sprdmp-crawl", 7, ["dcob", "wf-dcob", "grid3"])
     assert [(c.name, c.a, c.b, c.at_least) for c in seven] == [
