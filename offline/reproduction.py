@@ -187,8 +187,11 @@ def overall(verdicts: Iterable[str]) -> str:
 BASELINES = ("grid3", "grid5", "wf3", "wf5")
 
 
-def paper_claims(panel: str, n_dof: int, methods: Iterable[str], finals: pd.DataFrame | None = None) -> list[Claim]:
-    """SPEC §7's final-return claims that a humanoid panel of ``n_dof`` DoF with ``methods`` can test.
+def paper_claims(panel: str, n_dof: int, methods: Iterable[str], finals: pd.DataFrame | None = None,
+                 tested: Iterable[str] | None = None) -> list[Claim]:
+    """SPEC §7's final-return claims that a humanoid panel of ``n_dof`` DoF with ``methods`` can test,
+    of those named in ``tested`` (default: all; the protocol's panel says which its figure bears on,
+    e.g. the 4-DoF turn only C1: the paper's C2 and C4 speak of the 4-DoF crawl, Fig. 8b).
 
     C1: the better of DCOB and WF-DCOB (by mean final, from ``finals`` of :func:`final_table`)
     beats every baseline run; C2: DCOB beats Grid3 at 6 and 7 DoF, Grid5 at 4 DoF (same
@@ -210,4 +213,4 @@ def paper_claims(panel: str, n_dof: int, methods: Iterable[str], finals: pd.Data
     if {"dcob", "wf-dcob"} <= methods:
         claims.append(Claim("C4", (panel,), "dcob", "wf-dcob", at_least=True, text="DCOB ≥ WF-DCOB at 3–5 DoF")
                       if n_dof <= 5 else Claim("C4", (panel,), "wf-dcob", "dcob", text="WF-DCOB > DCOB at 6–7 DoF"))
-    return claims
+    return claims if tested is None else [c for c in claims if c.name in set(tested)]

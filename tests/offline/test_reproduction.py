@@ -111,6 +111,8 @@ def test_paper_claims_of_a_panel():
     assert [(c.name, c.a, c.b, c.at_least) for c in four] == [
         ("C1", "wf-dcob", "grid3", False), ("C1", "wf-dcob", "grid5", False), ("C2", "dcob", "grid5", False),
         ("C4", "dcob", "wf-dcob", True)]
+    turn = rp.paper_claims("4dof-grid-turn", 4, ["dcob", "wf-dcob", "grid3", "grid5"], finals, tested=("C1",))
+    assert [c.name for c in turn] == ["C1", "C1"]
     assert rp.overall([rp.HOLDS, rp.DIRECTION, rp.UNTESTED]) == rp.DIRECTION
     assert rp.overall([rp.HOLDS, rp.FAILS]) == rp.FAILS and rp.overall([rp.UNTESTED]) == rp.UNTESTED
 
@@ -176,5 +178,7 @@ def test_reproduction_notebook_on_the_committed_data():
     assert f"{len(committed)} of 8 panels have runs" in text
     in_progress = [panel for panel in committed
                    if not rp.enough_runs(load_runs(NOTEBOOK_DATA / panel, actions=False))]
+    turn = next(p for p in FIG8 if p.task == "turn")
+    assert not [line for line in text.split("\\n") if turn.folder in line and (" C2 " in line or " C4 " in line)]
     if in_progress:  # a panel committed run by run does not race before it has the runs
         assert f"no race yet (fewer than {rp.MIN_RUNS} runs of a method): {', '.join(in_progress)}" in text
