@@ -213,4 +213,7 @@ def paper_claims(panel: str, n_dof: int, methods: Iterable[str], finals: pd.Data
     if {"dcob", "wf-dcob"} <= methods:
         claims.append(Claim("C4", (panel,), "dcob", "wf-dcob", at_least=True, text="DCOB ≥ WF-DCOB at 3–5 DoF")
                       if n_dof <= 5 else Claim("C4", (panel,), "wf-dcob", "dcob", text="WF-DCOB > DCOB at 6–7 DoF"))
-    return claims if tested is None else [c for c in claims if c.name in set(tested)]
+    if tested is None:
+        return claims
+    tested = set(tested)
+    return [c for c in claims if c.name in tested]
