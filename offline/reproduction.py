@@ -23,6 +23,10 @@ bootstrap interval over runs (:func:`offline.stats.bootstrap_difference`); its v
 (Figs. 12–13) mean over runs passes ``fraction`` of the way from the panel's start (the mean of
 every run's first ``last`` episodes) to the best method's final figure; a panel races only when
 every method has ``MIN_RUNS`` runs (:func:`enough_runs`).
+
+What a run's final Q does without learning (``sim eval``: greedy, or Boltzmann at a fixed τ) is
+read from folders of evaluation logs, ``load_panels(..., evaluations=True)``, and tabled by
+:func:`evaluation_table`.
 """
 from __future__ import annotations
 
@@ -35,7 +39,7 @@ from typing import Iterable, Mapping, Sequence
 import numpy as np
 import pandas as pd
 
-from offline.curves import final_per_run, low_pass, return_curves
+from offline.curves import final_per_run, low_pass, method_order, return_curves
 from offline.logs import LogWarning, Runs, load_runs
 from offline.stats import bootstrap_difference
 
@@ -44,6 +48,7 @@ AT_FLOOR = "not informative (every run at the return floor)"
 MIN_RUNS = 3  # per method, for a verdict
 TOO_FEW = f"too few runs (fewer than {MIN_RUNS} a method)"
 FLOOR_END = "return-floor"  # the end reason of an episode cut off below the task's minimum return
+TIME_LIMIT_END = "time-limit"  # the end reason of an episode that lasted its whole length
 
 
 @dataclass(frozen=True)
@@ -52,8 +57,9 @@ class Panels:
     missing: list[str] = field(default_factory=list)  # panels without a folder or without logs
 
 
-def load_panels(data_dir: str | os.PathLike, names: Iterable[str]) -> Panels:
-    """Each panel's logs from ``data_dir/<name>/``; panels without logs are listed as missing."""
+def load_panels(data_dir: str | os.PathLike, names: Iterable[str], *, evaluations: bool = False) -> Panels:
+    """Each panel's logs from ``data_dir/<name>/``; panels without logs are listed as missing.
+    ``evaluations=True`` reads folders of evaluation logs (``sim eval``), for :func:`evaluation_table`."""
     runs, missing = {}, []
     for name in names:
         folder = Path(data_dir) / name
@@ -62,7 +68,7 @@ def load_panels(data_dir: str | os.PathLike, names: Iterable[str]) -> Panels:
             continue
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", LogWarning)  # a run still being written is read as far as it goes
-            runs[name] = load_runs(folder, actions=False)
+            runs[name] = load_runs(folder, actions=False, evaluations=evaluations)
     return Panels(runs, missing)
 
 
@@ -82,6 +88,25 @@ def final_table(panels: Mapping[str, Runs], last: int = 10) -> pd.DataFrame:
                          "episodes": int(group["episodes"].min()), "mean": group["final"].mean(),
                          "sd": group["final"].std(ddof=1) if len(group) > 1 else np.nan})
     return pd.DataFrame(rows, columns=["panel", "method", "runs", "episodes", "mean", "sd"])
+
+
+def evaluation_table(panels: Mapping[str, Runs]) -> pd.DataFrame:
+    """What each run's learnt Q does without learning (``sim eval`` logs, one or more per run):
+    per panel, method and policy temperature (0: greedy), the runs evaluated, the mean and SD
+    over runs of each run's mean evaluation return, each run's figure (by seed), and the share
+    of the episodes that lasted to the time limit (none cut off at the return floor)."""
+    rows = []
+    for name, runs in panels.items():
+        rank = {m: i for i, m in enumerate(method_order(runs.episodes["method"]))}  # the paper's order
+        episodes = runs.episodes.sort_values(["method", "tau", "seed"], key=lambda c: c.map(rank) if c.name == "method"
+                                             else c, kind="stable")
+        for (method, tau), group in episodes.groupby(["method", "tau"], sort=False):
+            per_run = group.groupby("seed")["ret"].mean()
+            rows.append({"panel": name, "method": method, "tau": tau, "runs": len(per_run),
+                         "mean": per_run.mean(), "sd": per_run.std(ddof=1) if len(per_run) > 1 else np.nan,
+                         "per_run": [round(float(r), 2) for r in per_run],
+                         "full_length": (group["end_reason"] == TIME_LIMIT_END).mean()})
+    return pd.DataFrame(rows, columns=["panel", "method", "tau", "runs", "mean", "sd", "per_run", "full_length"])
 
 
 def verdict(diff: float, low: float, high: float, *, at_least: bool = False) -> str:

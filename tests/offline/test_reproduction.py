@@ -144,6 +144,27 @@ def test_a_method_with_fewer_than_three_runs_gets_no_verdict():
     assert rp.overall([rp.TOO_FEW, rp.UNTESTED]) == rp.TOO_FEW and rp.overall([rp.TOO_FEW, rp.HOLDS]) == rp.HOLDS
 
 
+def test_evaluation_table_averages_each_run_then_the_runs():
+    """Per method and temperature: each run's mean evaluation return, their mean and SD over runs."""
+    rows = []
+    for method, seed, tau, returns, ends in [("grid3", 0, 0.0, [-41.0], ["return-floor"]),
+                                             ("dcob", 0, 0.0, [6.0], ["time-limit"]),
+                                             ("dcob", 1, 0.0, [2.0], ["time-limit"]),
+                                             ("dcob", 0, 0.02, [1.0, 3.0], ["time-limit", "return-floor"])]:
+        run = f"{method}-seed{seed}-eval-tau{tau}"
+        rows += [{"run": run, "condition": "panel", "method": method, "seed": seed, "episode": e, "ret": r,
+                  "end_reason": end, "tau": tau} for e, (r, end) in enumerate(zip(returns, ends))]
+    runs = Runs(runs=pd.DataFrame(), episodes=pd.DataFrame(rows), actions=pd.DataFrame())
+    table = rp.evaluation_table({"panel": runs})
+    assert table[["method", "tau"]].values.tolist() == [["dcob", 0.0], ["dcob", 0.02], ["grid3", 0.0]]
+    table = table.set_index(["method", "tau"])
+    assert table.loc[("dcob", 0.0), ["runs", "mean"]].tolist() == [2, 4.0]
+    assert table.loc[("dcob", 0.0), "sd"] == pytest.approx(np.sqrt(8.0))
+    assert table.loc[("dcob", 0.0), "per_run"] == [6.0, 2.0] and table.loc[("dcob", 0.0), "full_length"] == 1.0
+    assert table.loc[("dcob", 0.02), "mean"] == 2.0 and table.loc[("dcob", 0.02), "full_length"] == 0.5
+    assert np.isnan(table.loc[("grid3", 0.0), "sd"]) and table.loc[("grid3", 0.0), "full_length"] == 0.0
+
+
 @pytest.fixture(scope="module")
 def panel_dir(toy_logs, tmp_path_factory) -> Path:
     """Two panels of Fig. 8 made of real (toy-maze) logs; the others missing."""
@@ -166,9 +187,12 @@ def test_load_panels_names_the_missing_ones(panel_dir, toy_logs):
 
 
 def test_reproduction_notebook_on_some_panels(panel_dir):
-    notebook = notebook_runner._execute("reproduction.ipynb", {"DCOB_FIG8_DIR": str(panel_dir)})
+    no_evaluations = panel_dir / "no-evaluations"
+    notebook = notebook_runner._execute("reproduction.ipynb", {"DCOB_FIG8_DIR": str(panel_dir),
+                                                               "DCOB_FIG8_EVAL_DIR": str(no_evaluations)})
     text = notebook_runner._outputs(notebook)
     assert "image/png" in text and "2 of 8 panels have runs" in text and "missing (not run yet)" in text
+    assert f"{no_evaluations}: no evaluations kept" in text
     assert "C1 (learns fastest)" in text and "C2" in text
 
 
@@ -180,5 +204,12 @@ def test_reproduction_notebook_on_the_committed_data():
                    if not rp.enough_runs(load_runs(NOTEBOOK_DATA / panel, actions=False))]
     turn = next(p for p in FIG8 if p.task == "turn")
     assert not [line for line in text.split("\\n") if turn.folder in line and (" C2 " in line or " C4 " in line)]
+    evaluated = [p.folder for p in FIG8 if any((NOTEBOOK_DATA.with_name("fig8-eval") / p.folder).glob("*.msgpack"))]
+    if evaluated:  # every kept evaluation log is tabled, greedy ones at tau 0
+        assert f"data/fig8-eval: evaluations of {', '.join(evaluated)}" in text
+        greedy = rp.evaluation_table(rp.load_panels(NOTEBOOK_DATA.with_name("fig8-eval"), evaluated,
+                                                    evaluations=True).runs)
+        assert (greedy["tau"] == 0).any() and greedy["runs"].sum() == sum(
+            len(list((NOTEBOOK_DATA.with_name("fig8-eval") / p).glob("*.msgpack"))) for p in evaluated)
     if in_progress:  # a panel committed run by run does not race before it has the runs
         assert f"no race yet (fewer than {rp.MIN_RUNS} runs of a method): {', '.join(in_progress)}" in text
