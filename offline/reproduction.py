@@ -97,15 +97,14 @@ def evaluation_table(panels: Mapping[str, Runs]) -> pd.DataFrame:
     of the episodes that lasted to the time limit (none cut off at the return floor)."""
     rows = []
     for name, runs in panels.items():
-        rank = {m: i for i, m in enumerate(method_order(runs.episodes["method"]))}  # the paper's order
-        episodes = runs.episodes.sort_values(["method", "tau", "seed"], key=lambda c: c.map(rank) if c.name == "method"
-                                             else c, kind="stable")
-        for (method, tau), group in episodes.groupby(["method", "tau"], sort=False):
-            per_run = group.groupby("seed")["ret"].mean()
-            rows.append({"panel": name, "method": method, "tau": tau, "runs": len(per_run),
-                         "mean": per_run.mean(), "sd": per_run.std(ddof=1) if len(per_run) > 1 else np.nan,
-                         "per_run": [round(float(r), 2) for r in per_run],
-                         "full_length": (group["end_reason"] == TIME_LIMIT_END).mean()})
+        episodes = runs.episodes
+        for method in method_order(episodes["method"]):  # the paper's order, then τ ascending
+            for tau, group in episodes[episodes["method"] == method].groupby("tau"):
+                per_run = group.groupby("seed")["ret"].mean()
+                rows.append({"panel": name, "method": method, "tau": tau, "runs": len(per_run),
+                             "mean": per_run.mean(), "sd": per_run.std(ddof=1) if len(per_run) > 1 else np.nan,
+                             "per_run": [round(float(r), 2) for r in per_run],
+                             "full_length": (group["end_reason"] == TIME_LIMIT_END).mean()})
     return pd.DataFrame(rows, columns=["panel", "method", "tau", "runs", "mean", "sd", "per_run", "full_length"])
 
 

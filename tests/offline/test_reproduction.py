@@ -204,12 +204,12 @@ def test_reproduction_notebook_on_the_committed_data():
                    if not rp.enough_runs(load_runs(NOTEBOOK_DATA / panel, actions=False))]
     turn = next(p for p in FIG8 if p.task == "turn")
     assert not [line for line in text.split("\\n") if turn.folder in line and (" C2 " in line or " C4 " in line)]
-    evaluated = [p.folder for p in FIG8 if any((NOTEBOOK_DATA.with_name("fig8-eval") / p.folder).glob("*.msgpack"))]
+    eval_data = NOTEBOOK_DATA.with_name("fig8-eval")
+    evaluated = [p.folder for p in FIG8 if any((eval_data / p.folder).glob("*.msgpack"))]
     if evaluated:  # every kept evaluation log is tabled, greedy ones at tau 0
         assert f"data/fig8-eval: evaluations of {', '.join(evaluated)}" in text
-        greedy = rp.evaluation_table(rp.load_panels(NOTEBOOK_DATA.with_name("fig8-eval"), evaluated,
-                                                    evaluations=True).runs)
+        greedy = rp.evaluation_table(rp.load_panels(eval_data, evaluated, evaluations=True).runs)
         assert (greedy["tau"] == 0).any() and greedy["runs"].sum() == sum(
-            len(list((NOTEBOOK_DATA.with_name("fig8-eval") / p).glob("*.msgpack"))) for p in evaluated)
+            len(list((eval_data / p).glob("*.msgpack"))) for p in evaluated)
     if in_progress:  # a panel committed run by run does not race before it has the runs
         assert f"no race yet (fewer than {rp.MIN_RUNS} runs of a method): {', '.join(in_progress)}" in text
